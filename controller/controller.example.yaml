@@ -44,8 +44,14 @@ timing:  # cycle, deadline and solver-process supervision
   # (overlaps them with the solve; the answer is dropped if they degrade)
   speculative_request: true
   # s, a state older than this when the loop picks it up (its first frame's bus timestamp vs
-  # now) is not answered but skipped and counted (input fault stale); null = timing.deadline
+  # now) is not solved but skipped and counted (input fault stale; see answer_skipped); null =
+  # timing.deadline
   max_state_age: null
+  # answer a skipped state (stale at pick-up or superseded by a newer one read with it) at once
+  # with the passive command, mode FALLBACK_DEADLINE_MISS, while it is younger than 13 periods
+  # (the 4-bit state_seq's alias window); false: leave it unanswered (the ECU's command timeout
+  # covers it)
+  answer_skipped: true
   # unanswered solver requests before cycles fall back without asking (reason worker_busy)
   max_outstanding: 2
 

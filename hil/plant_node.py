@@ -36,7 +36,8 @@ Two clocks:
 
 Matching (the damper ECU, online): a command answers the newest state of its 4-bit sequence
 sent before it, if that was sent not more than ``max_age_cycles`` (14) periods before it: the
-controller daemon never answers an older state (it skips those), so any number of skipped
+controller daemon never answers an older state (a state it lags behind is skipped, and answered
+at once with a passive fallback only while it is younger than 13 periods), so any number of skipped
 states before it does not matter. Not applied (and flagged): no such state (unmatched), a
 second state of the sequence in that window after the last answered one (a burst: ambiguous),
 an answer to an older state than the last answer (out of order: the controller answers in
@@ -549,7 +550,7 @@ class PlantNode:
                 # never two states back to back: a late instant (not late enough to slip)
                 # followed at once by the next one leaves the controller no moment to read
                 # the first (a plant above the controller's priority would otherwise send
-                # both before it runs; the controller then drops the older as superseded)
+                # both before it runs; the controller then skips the older as superseded)
                 gap = time.monotonic() - self._t_prev_send
                 if gap < cfg.min_state_gap:
                     time.sleep(cfg.min_state_gap - gap)

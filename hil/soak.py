@@ -716,21 +716,26 @@ def cpu_budget(window: dict[str, dict[str, float]], plant: dict[str, Any],
 
 def unanswered_causes(audit: dict[str, Any], daemon: dict[str, Any]) -> dict[str, Any]:
     """The log audit's cycles without a command, split by what the daemon says of them (its
-    exit summary): skipped as stale (picked up older than timing.max_state_age, or a newer
-    state already read: superseded), not answered for bad input, and the rest (the daemon
-    never saw the state, or its answer was lost, unmatched or ambiguous on the bus). Each of
-    them is a cycle without a command; this says why, it forgives none."""
+    exit summary): skipped as stale and left unanswered (``daemon_skipped_stale``: picked up
+    older than timing.max_state_age, or a newer state already read, and too old to answer
+    within the alias window; ``daemon_skipped_answered`` counts the skipped states that did
+    get a passive fallback, and ``daemon_skipped_superseded`` / ``_too_old`` split all skipped
+    states), not answered for bad input, and the rest (the daemon never saw the state, or
+    its answer was lost, unmatched or ambiguous on the bus). Each of them is a cycle without
+    a command; this says why, it forgives none."""
     total = int(audit["unanswered_states"])
     if not daemon or daemon.get("unanswered_states") is None:
         return {"total": total}
     skipped = int(daemon.get("stale_skipped") or 0)
     superseded = int(daemon.get("stale_superseded") or 0)
+    answered = int(daemon.get("stale_answered") or 0)
     unans = int(daemon["unanswered_states"])
-    return {"total": total, "daemon_skipped_stale": skipped,
+    return {"total": total, "daemon_skipped_stale": skipped - answered,
+            "daemon_skipped_answered": answered,
             "daemon_skipped_superseded": superseded,
             "daemon_skipped_too_old": skipped - superseded,
             "daemon_stale_age_max_ms": daemon.get("stale_age_max_ms"),
-            "daemon_not_answered_other": unans - skipped,
+            "daemon_not_answered_other": unans - (skipped - answered),
             "not_accounted_by_daemon": total - unans,
             "daemon_states": daemon.get("states")}
 
@@ -771,7 +776,9 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
         why = ""
         if "daemon_skipped_stale" in c:
             why = (f": {c['daemon_skipped_stale']} skipped by the daemon as stale "
-                   f"({c['daemon_skipped_superseded']} of them superseded), "
+                   f"and left unanswered ({c['daemon_skipped_superseded']} skipped as "
+                   f"superseded, {c.get('daemon_skipped_answered', 0)} answered with a "
+                   "passive fallback), "
                    f"{c['daemon_not_answered_other']} not answered for bad input, "
                    f"{c['not_accounted_by_daemon']} not accounted for by the daemon")
         problems.append(f"{a['unanswered_states']} cycle(s) without a command"

@@ -99,8 +99,14 @@ class TimingConfig:
     max_state_age: float | None = _f(None, kind="float", lo=1e-4, hi=1.0, nullable=True,
                                      doc="s, a state older than this when the loop picks it "
                                          "up (its first frame's bus timestamp vs now) is not "
-                                         "answered but skipped and counted (input fault "
-                                         "stale); null = timing.deadline")
+                                         "solved but skipped and counted (input fault "
+                                         "stale; see answer_skipped); null = timing.deadline")
+    answer_skipped: bool = _f(True, kind="bool",
+                              doc="answer a skipped state (stale at pick-up or superseded by a "
+                                  "newer one read with it) at once with the passive command, "
+                                  "mode FALLBACK_DEADLINE_MISS, while it is younger than 13 "
+                                  "periods (the 4-bit state_seq's alias window); false: leave "
+                                  "it unanswered (the ECU's command timeout covers it)")
     max_outstanding: int = _f(2, kind="int", lo=1, hi=16,
                               doc="unanswered solver requests before cycles fall back "
                                   "without asking (reason worker_busy)")

@@ -47,6 +47,7 @@ _WATCHDOG_MODE_TO_COMMAND = {W.Mode.FAULT: CommandMode.FAULT_LATCHED,
 GC_EVERY = 20  # cycles between young-generation collections (outside the cycle)
 GC_FULL_EVERY = 2000  # cycles between full collections of the unfrozen objects
 CYCLE_WAIT = 0.001  # s the loop waits in place (at most) for the rest of a state cycle
+ALIAS_STEPS = 13  # newer states (sequence steps) at which a skipped state is left unanswered
 MAX_BATCH = 256  # frames read from the bus before they are handled (about 50 states)
 
 
@@ -203,9 +204,10 @@ class ControlLoop:
                           faults=dict(self.wd.faults), reason=self.wd.fault_reason or None)
 
     # -- one cycle ----------------------------------------------------------------------------
-    def on_state(self, ev: StateEvent, superseded: bool = False) -> None:
+    def on_state(self, ev: StateEvent, superseded: bool = False, newer: int = 0) -> None:
         """One complete state: a cycle, unless it is stale (older than timing.max_state_age
-        at pick-up) or superseded (a newer state was read in the same batch)."""
+        at pick-up) or superseded (a newer state was read in the same batch). ``newer``: the
+        sequence steps from it to the newest state of its batch (0 for the newest)."""
         now = self.clock()
         t_arr = min(ev.t_arrival, now)
         deadline = t_arr + self.cfg.timing.deadline
@@ -217,12 +219,16 @@ class ControlLoop:
         faults = list(ev.faults)
         age = now - ev.t_arrival
         if (superseded or age > self.max_state_age) and not faults:
-            # The loop got to this state too late to answer it within its deadline (the daemon
-            # lagged: stall, burst, slow host), or it already holds a newer one. Never answered:
-            # the answer would reach the damper ECU far behind the state, and after 15 periods
-            # it would carry the 4-bit state_seq of a newer state. Skipped to the newest; the
-            # ECU's command timeout covers the gap.
-            self._skip_stale(ev, seq64, now, age, superseded)
+            # The loop got to this state too late to solve it within its deadline (the daemon
+            # lagged: stall, burst, slow host), or it already holds a newer one. Not solved:
+            # the loop moves on to the newest. Answered at once with the passive command
+            # marked FALLBACK_DEADLINE_MISS (timing.answer_skipped) while it is younger than
+            # the alias window, so the cycle has a command and the bus says it was missed;
+            # older than that its 4-bit state_seq could name a newer state: left unanswered,
+            # the ECU's command timeout covers the gap.
+            answered = (self.cfg.timing.answer_skipped and newer < ALIAS_STEPS
+                        and self._answer_skipped(ev, seq64, t_arr, deadline, superseded))
+            self._skip_stale(ev, seq64, now, age, superseded, answered=answered, newer=newer)
             return
         if self._stale_run:
             self.log.emit("info", "stale_run_end", skipped=self._stale_run, seq64=seq64)
@@ -344,17 +350,7 @@ class ControlLoop:
         t_sent = self.clock()
         # ---- the cycle is over: bookkeeping only ----
         self._answered += 1
-        self._last_seq = ev.seq
-        latency = t_sent - t_arr
-        st.r_latency.put(latency)
-        st.latency.observe(latency)
-        if self._last_cmd_t is not None:
-            st.r_period.put(t_sent - self._last_cmd_t)
-        self._last_cmd_t = t_sent
-        st.commands[cmd_mode.name] += 1
-        if reason:
-            st.fallbacks[reason] += 1
-            self._fallback_total += 1
+        self._count_command(ev.seq, t_arr, t_sent, cmd_mode, reason)
         if math.isfinite(solve):
             st.r_solve.put(solve)
             st.solve.observe(solve)
@@ -383,12 +379,65 @@ class ControlLoop:
             gc.collect(2 if self._answered % GC_FULL_EVERY == 0 else 0)
         self._maybe_restart_worker(t_sent)
 
-    def _skip_stale(self, ev: StateEvent, seq64: int, now: float, age: float,
-                    superseded: bool, counted_state: bool = False) -> None:
-        """``counted_state``: the watchdog already took the state as valid input (an answer
-        dropped at the send): only the counts and the hooks."""
+    def _count_command(self, seq: int, t_arr: float, t_sent: float, mode: CommandMode,
+                       reason: str) -> None:
+        """Counts, latency and period of one state-answering command put on the bus."""
         st = self.stats
-        st.unanswered += 1
+        self._last_seq = seq
+        latency = t_sent - t_arr
+        st.r_latency.put(latency)
+        st.latency.observe(latency)
+        if self._last_cmd_t is not None:
+            st.r_period.put(t_sent - self._last_cmd_t)
+        self._last_cmd_t = t_sent
+        st.commands[mode.name] += 1
+        if reason:
+            st.fallbacks[reason] += 1
+            self._fallback_total += 1
+
+    def _answer_skipped(self, ev: StateEvent, seq64: int, t_arr: float, deadline: float,
+                        superseded: bool) -> bool:
+        """Send the passive command for a state the loop skips (stale at pick-up or
+        superseded), mode FALLBACK_DEADLINE_MISS (FAULT_LATCHED while latched), fallback
+        reason ``superseded`` or ``late_pickup``. True if it went out; False if it is already
+        as old as the alias window (not sent: the E2E counter is kept for the next command).
+        The passive command is always allowed (safety layer); it is recorded as the rate
+        reference, because the ECU applies it at this state's actuation instant."""
+        v = np.asarray(ev.meas.damper_velocity, dtype=float)
+        forces, _ = self.safety.passive(v)
+        mode = (CommandMode.FAULT_LATCHED if self.wd.mode == W.Mode.FAULT
+                else CommandMode.FALLBACK_DEADLINE_MISS)
+        msg = self._encode(forces, mode, ev.seq)
+        if self.clock() - t_arr >= self.alias_age:
+            self._reuse_counter = msg.data[1] & 0x0F
+            return False
+        sent = self._send(msg)
+        t_sent = self.clock()
+        self.safety.record(forces, t_sent)
+        st = self.stats
+        reason = "superseded" if superseded else "late_pickup"
+        st.stale_answered += 1
+        self._count_command(ev.seq, t_arr, t_sent, mode, reason)
+        if t_sent > deadline or not sent:
+            st.deadline_misses += 1
+        if self.on_command is not None:
+            self.on_command(msg, {"seq": ev.seq, "seq64": seq64, "mode": mode,
+                                  "reason": reason, "t_arrival": t_arr, "t_sent": t_sent,
+                                  "t_start": t_sent, "deadline": deadline,
+                                  "t_drained": self._t_drained, "forces": np.asarray(forces),
+                                  "v": v, "solve": math.nan, "solve_cpu": math.nan,
+                                  "roundtrip": math.nan, "t_request": math.nan,
+                                  "t_answer": math.nan})
+        return True
+
+    def _skip_stale(self, ev: StateEvent, seq64: int, now: float, age: float,
+                    superseded: bool, counted_state: bool = False,
+                    answered: bool = False, newer: int = 0) -> None:
+        """``counted_state``: the watchdog already took the state as valid input (an answer
+        dropped at the send): only the counts and the hooks. ``answered``: a passive fallback
+        went out for it (:meth:`_answer_skipped`): skipped, but not unanswered."""
+        st = self.stats
+        st.unanswered += not answered
         st.stale_skipped += 1
         st.stale_superseded += superseded
         st.stale_age_max = max(st.stale_age_max, age)
@@ -403,12 +452,13 @@ class ControlLoop:
         if not self._stale_run:
             self.log.emit("warning", "stale_state", seq=ev.seq, seq64=seq64,
                           age_ms=round(age * 1e3, 3), superseded=superseded,
+                          answered=answered,
                           max_state_age_ms=round(self.max_state_age * 1e3, 3))
         self._stale_run += 1
         if self.on_skip is not None:
             self.on_skip({"seq": ev.seq, "seq64": seq64, "age": age,
                           "t_arrival": min(ev.t_arrival, now), "t_start": now,
-                          "superseded": superseded,
+                          "superseded": superseded, "answered": answered, "newer": newer,
                           "v": np.asarray(ev.meas.damper_velocity, dtype=float)})
 
     def _request(self, w: SolverWorker | ThreadWorker, seq64: int, meas: Measurement, send_at: float
@@ -482,9 +532,10 @@ class ControlLoop:
 
     def on_frames(self, batch: list[can.Message], now: float | None = None) -> None:
         """Feed every frame read in one go; of the states they complete only the newest is a
-        cycle: the older ones are skipped unanswered as superseded (input fault stale), so the
-        daemon never answers a state when it already holds a newer one (after a backlog or a
-        burst from the sender the 4-bit state_seq could otherwise alias). ``now``: when the
+        cycle (solved): the older ones are skipped as superseded (input fault stale) and, with
+        fewer than ALIAS_STEPS newer states read, answered at once with a passive fallback;
+        with more, left unanswered (after a backlog or a burst from the sender the 4-bit
+        state_seq could otherwise alias). ``now``: when the
         batch was read (monotonic s; default: now), the local receive time of all its frames
         (one clock read per batch, not per frame: a read costs ~8-20 us inside UML)."""
         t_read = self.clock() if now is None else now
@@ -500,10 +551,20 @@ class ControlLoop:
                 self._mode_changed(before)
                 continue
             events += self.wire.feed(msg, t_read)
-        last = max((i for i, ev in enumerate(events) if isinstance(ev, StateEvent)), default=-1)
+        # sequence steps from each state to the newest of the batch (a burst of states read
+        # at once: an older one is answered only while fewer than ALIAS_STEPS newer ones exist)
+        newer: dict[int, int] = {}
+        steps, nxt = 0, None
+        for i in range(len(events) - 1, -1, -1):
+            ev = events[i]
+            if isinstance(ev, StateEvent):
+                if nxt is not None:
+                    steps += (nxt - ev.seq) % self.wire.seq_modulus
+                newer[i], nxt = steps, ev.seq
+        last = max(newer, default=-1)
         for i, ev in enumerate(events):
             if isinstance(ev, StateEvent):
-                self.on_state(ev, superseded=i != last)
+                self.on_state(ev, superseded=i != last, newer=newer[i])
                 if self._loop_stalls and self._seq64 in self._loop_stalls:
                     # test injection: the daemon itself lags after this state (answered or not)
                     self._loop_stalls = self._loop_stalls - {self._seq64}

@@ -74,6 +74,7 @@ class Stats:
     unanswered: int = 0  # states not answered (repeated / bad content / stale)
     stale_skipped: int = 0  # states older than timing.max_state_age at pick-up: not answered
     stale_superseded: int = 0  # ... of them: a newer state was read in the same batch
+    stale_answered: int = 0  # ... of them answered at once with a passive fallback
     stale_age_max: float = 0.0  # s, oldest of them
     late_unsent: int = 0  # answers not sent: older than the alias window at the send (stall)
     deadline_misses: int = 0  # a command put on the bus after its deadline
@@ -108,6 +109,7 @@ class Stats:
             "unanswered_states": self.unanswered,
             "stale_skipped": self.stale_skipped,
             "stale_superseded": self.stale_superseded,
+            "stale_answered": self.stale_answered,
             "stale_age_max_ms": self.stale_age_max * 1e3,
             "late_unsent": self.late_unsent,
             "deadline_misses": self.deadline_misses,
@@ -148,7 +150,8 @@ def format_summary(s: dict) -> str:
                                                 sorted(s["safety_rejections"].items()))
                                       or "none"),
            f"  unanswered states {s['unanswered_states']} (stale skipped {s['stale_skipped']}, "
-           f"{s['stale_superseded']} of them superseded"
+           f"{s['stale_superseded']} of them superseded, {s['stale_answered']} of them "
+           "answered with a passive fallback"
            f", oldest {s['stale_age_max_ms']:.1f} ms), unknown frames "
            f"{s['unknown_frames']}, own-id frames {s['own_id_frames']}, tx blocked "
            f"{s['tx_blocked']}, late answers discarded {s['late_answers_discarded']}, "
@@ -189,8 +192,10 @@ class StatsCollector:
                 ("truckhil_deadline_misses", "Commands sent after their deadline",
                  s.deadline_misses),
                 ("truckhil_unanswered_states", "States not answered", s.unanswered),
-                ("truckhil_stale_states", "States too old at pick-up, skipped unanswered",
-                 s.stale_skipped),
+                ("truckhil_stale_states", "States too old at pick-up or superseded, not "
+                 "solved", s.stale_skipped),
+                ("truckhil_stale_answered", "Stale states answered at once with a passive "
+                 "fallback", s.stale_answered),
                 ("truckhil_unknown_frames", "Frames with unknown ids", s.unknown_frames),
                 ("truckhil_own_id_frames", "Our command id from another sender",
                  s.own_id_frames),

@@ -160,10 +160,16 @@ class DaemonThread:
         return self.summary
 
 
+def unanswered_skips(skips: list[dict]) -> int:
+    """States the daemon skipped (stale or superseded) and left without any command."""
+    return sum(1 for s in skips if not s.get("answered"))
+
+
 def demo_ok(audit: dict[str, Any], daemon_skipped: int) -> bool:
     """The run's verdict: the log audit is clean, except for states the daemon itself counted
-    as skipped (picked up later than timing.max_state_age: it never answers those, and the
-    damper ECU's command timeout covers the gap) - any other unanswered state fails."""
+    as skipped and left unanswered (``daemon_skipped``: picked up too late to answer within
+    the alias window; the damper ECU's command timeout covers the gap) - any other unanswered
+    state fails."""
     if audit["ok"]:
         return True
     rest = [v for v in audit["violations"] if not v.endswith("state(s) without an answer")]
@@ -404,7 +410,9 @@ def _demo(args: argparse.Namespace) -> int:
         "change_pct": {label: results["random-road"][label]["change_pct"]},
         "timing": timing, "audit": run.audit.summary, "plant": plant,
         "daemon": run.daemon, "daemon_skipped_states": len(run.extra["daemon_skips"]),
-        "ok": demo_ok(run.audit.summary, len(run.extra["daemon_skips"])), "files": files,
+        "daemon_skipped_unanswered": unanswered_skips(run.extra["daemon_skips"]),
+        "ok": demo_ok(run.audit.summary, unanswered_skips(run.extra["daemon_skips"])),
+        "files": files,
     }
     if args.json:
         sys.stdout.write(to_json(obj) + "\n")
@@ -417,7 +425,7 @@ def _demo(args: argparse.Namespace) -> int:
                  f"Saved {len(files)} files into {out} (bus log: {files[0]})"]
         sys.stdout.write("\n\n".join(parts) + "\n")
     sys.stdout.flush()
-    return 0 if demo_ok(run.audit.summary, len(run.extra["daemon_skips"])) else 1
+    return 0 if demo_ok(run.audit.summary, unanswered_skips(run.extra["daemon_skips"])) else 1
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

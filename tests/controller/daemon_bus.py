@@ -209,11 +209,28 @@ def match_commands(seen: Seen) -> dict[int, tuple[float, object]]:
         rec["k"] = k
     for rec in seen.skipped:  # stale states the loop skipped: identified the same way
         k, _ = by_v[np.asarray(rec["v"], dtype=float).tobytes()]
-        assert k not in out, f"state {k} reported skipped as stale but answered"
         rec["k"] = k
+        if not rec["answered"]:
+            assert k not in out, f"state {k} reported skipped unanswered but answered"
+            continue
+        # answered at once with the passive fallback (timing.answer_skipped), never solved
+        assert k in out, f"state {k} reported answered as skipped but no command on the bus"
+        late = [r for r in seen.records if r.get("k") == k]
+        assert len(late) == 1 and late[0]["reason"] in LATE_REASONS, late
+        assert out[k][1].mode.name in ("FALLBACK_DEADLINE_MISS", "FAULT_LATCHED"), out[k]
+        assert rec["newer"] < 13, rec  # fewer than 13 newer states read with it
     return out
 
 
+# fallback reasons of a skipped state answered at once with the passive command
+LATE_REASONS = ("superseded", "late_pickup")
+
+
 def stale_skipped(seen: Seen) -> set[int]:
-    """States the loop skipped as stale (call after match_commands)."""
-    return {r["k"] for r in seen.skipped}
+    """States the loop skipped as stale and left unanswered (call after match_commands)."""
+    return {r["k"] for r in seen.skipped if not r["answered"]}
+
+
+def late_answered(seen: Seen) -> set[int]:
+    """States the loop skipped as stale and answered at once with a passive fallback."""
+    return {r["k"] for r in seen.skipped if r["answered"]}

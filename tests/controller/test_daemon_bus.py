@@ -16,7 +16,14 @@ from __future__ import annotations
 import numpy as np
 
 from plant.damper_region import PassivityRegion
-from tests.controller.daemon_bus import PARAMS, match_commands, run_daemon, stale_skipped
+from tests.controller.daemon_bus import (
+    LATE_REASONS,
+    PARAMS,
+    late_answered,
+    match_commands,
+    run_daemon,
+    stale_skipped,
+)
 
 REGION = PassivityRegion.from_params(PARAMS.dampers)
 F_TOL = 8.0 + 1e-6  # N, half the DBC force step
@@ -38,21 +45,31 @@ def assert_all_passive(seen):
     for _, cmd in seen.commands:
         if cmd.mode.name in ("FAILSAFE_NO_INPUT", "SHUTDOWN"):
             assert np.all(cmd.forces == 0)
-    # no state answered that was older than timing.max_state_age when the loop picked it up
-    # (such an answer could alias onto a newer state via the 4-bit state_seq); every state the
-    # loop skipped as stale was that old, and none of them was answered (match_commands)
+    # no state solved that was older than timing.max_state_age when the loop picked it up;
+    # every state the loop skipped as stale was that old or superseded; a skipped state is
+    # answered only by the passive fallback, within the alias window (13 periods: an older
+    # answer could alias onto a newer state via the 4-bit state_seq), or not at all
+    # (match_commands: one or the other, as reported)
     for r in seen.records:
-        assert r["t_start"] - r["t_arrival"] <= seen.max_state_age + 1e-9, r
+        if r["reason"] in LATE_REASONS:
+            assert r["t_sent"] - r["t_arrival"] < 0.065, r
+        else:
+            assert r["t_start"] - r["t_arrival"] <= seen.max_state_age + 1e-9, r
     for r in seen.skipped:
         assert r["age"] > seen.max_state_age or r["superseded"], r
     # newest first: when the loop began a cycle for state k, no newer state had reached its
     # socket before it last read the queue (an answer to k could then alias onto a newer
     # state with the same 4-bit number once the sender is 15 states ahead, e.g. in a burst)
+    # (a skipped state answered with the fallback: fewer than 13 newer states had arrived)
+    late = late_answered(seen)
     for k, _ in matched.items():
         r = rec_by_seq(seen)[k]
         newer = [j for j, t in seen.sent_done.items()
                  if j > k and t + seen.delivery_margin < r["t_drained"]]
-        assert not newer, f"state {k} answered although {newer[:3]} had already arrived"
+        if k in late:
+            assert all(j - k < 13 for j in newer), (k, newer)
+        else:
+            assert not newer, f"state {k} answered although {newer[:3]} had already arrived"
     # E2E alive counter: +1 (mod 15) per transmitted command frame, whatever the path
     ctr = [cmd.counter for _, cmd in seen.commands]
     steps = {(b - a) % 15 for a, b in zip(ctr, ctr[1:], strict=False)}
@@ -66,11 +83,14 @@ STALE_MAX = 0.25
 
 
 def assert_answered_or_skipped_stale(seen, summary, matched, n) -> set[int]:
-    """Every state 0..n-1 answered exactly once or skipped as stale (counted), never both."""
+    """Every state 0..n-1 answered exactly once or skipped as stale unanswered (counted), never
+    both; returns the unanswered ones."""
     stale = stale_skipped(seen)
     assert not stale & set(matched), sorted(stale & set(matched))
     assert set(matched) | stale == set(range(n)), sorted(set(range(n)) - set(matched) - stale)
     assert summary["stale_skipped"] == len(seen.skipped)
+    assert summary["stale_answered"] == len(late_answered(seen))
+    assert summary["unanswered_states"] >= len(stale)
     assert summary["input_faults"].get("stale", 0) == len(seen.skipped)
     assert len(stale) <= STALE_MAX * n, f"{len(stale)} stale states of {n}"
     return stale
@@ -86,7 +106,8 @@ LOAD_MAX = 0.6
 def load_fallbacks(seen, exclude=()):
     """Cycles that fell back on timing without an injected stall (machine load)."""
     return {r["k"] for r in seen.records
-            if r["reason"] in ("deadline", "worker_busy") and r["k"] not in exclude}
+            if r["reason"] in ("deadline", "worker_busy") + LATE_REASONS
+            and r["k"] not in exclude}
 
 
 def active_share(seen, ks) -> float:
@@ -109,7 +130,7 @@ def assert_only_load_effects(seen, summary, ks) -> None:
             continue
         r = recs[k]
         ok = (r["mode"].name == "ACTIVE" or r["reason"] in ("deadline", "worker_busy")
-              or (only_late and r["reason"] in DEGRADED_REASONS))
+              + LATE_REASONS or (only_late and r["reason"] in DEGRADED_REASONS))
         assert ok, (k, r["mode"].name, r["reason"], summary["watchdog_faults"])
 
 
@@ -186,7 +207,8 @@ def test_slow_and_blocking_solves_fall_back_on_time_and_mpc_resumes():
         stalled |= window
     for k in stalled:
         assert matched[k][1].mode.name in FALLBACKS, k
-        assert recs[k]["reason"] in ("deadline", "worker_busy") + DEGRADED_REASONS, recs[k]
+        assert recs[k]["reason"] in ("deadline", "worker_busy") + DEGRADED_REASONS \
+            + LATE_REASONS, recs[k]
     timed = [k for k in stalled if recs[k]["reason"] in ("deadline", "worker_busy")]
     assert all(matched[k][1].mode.name == "FALLBACK_DEADLINE_MISS" for k in timed)
     lat = loop_latency([recs[k] for k in sorted(timed)])
@@ -199,31 +221,50 @@ def test_slow_and_blocking_solves_fall_back_on_time_and_mpc_resumes():
     assert summary["late_answers_discarded"] >= 1
 
 
-def test_states_too_old_at_pick_up_are_skipped_counted_and_never_answered():
+def test_states_too_old_at_pick_up_are_skipped_counted_and_never_solved():
     """The loop thread itself stalls for 100 ms (20 periods, beyond the 15 of the 4-bit
     sequence number) after answering states 100 and 200: the states queued meanwhile are read
     in one go and all but the newest are superseded; that one is itself older than
     timing.max_state_age (= the 4 ms deadline) unless it arrived in the last 4 ms. After a
     100 ms stall at 250 with the sender silent for 120 ms from 252 on, state 251 is alone
     but 95 ms old.
-    All of them are skipped (input fault 'stale', counted, never answered); the daemon answers
-    the next fresh state; a skip alone does not degrade the daemon, but a loop that resumes
-    with nothing newer than watchdog.state_timeout goes FAILSAFE, then passive while it
-    recovers."""
+    None of them is solved (input fault 'stale', counted). Those with fewer than 13 newer
+    states read with them and younger than 13 periods are answered at once with the passive
+    command, FALLBACK_DEADLINE_MISS (timing.answer_skipped); the older ones, which could alias
+    onto a newer state, are never answered. The daemon then answers the next fresh state; a
+    skip alone does not degrade the daemon, but a loop that resumes with nothing newer than
+    watchdog.state_timeout goes FAILSAFE, then passive while it recovers."""
     seen, summary, loop = run_daemon(300, loop_stall_seqs=[100, 200, 250], loop_stall_s=0.1,
                                      skip=lambda k: 252 <= k <= 275, state_timeout=0.05,
                                      late_after=0.04)
     matched = assert_all_passive(seen)  # incl. pick-up age <= max_state_age, newest first
     ks = [k for k in range(300) if not 252 <= k <= 275]
-    stale = stale_skipped(seen)
+    stale, late = stale_skipped(seen), late_answered(seen)
+    recs = rec_by_seq(seen)
     # (the codec's P11 receiver drops the first cycle after a gap of > 3 counters: 276)
     assert not stale & set(matched) and set(ks) - set(matched) - stale <= {276}
     assert summary["stale_skipped"] == len(seen.skipped) == summary["input_faults"]["stale"]
+    assert summary["stale_answered"] == len(late)
     assert seen.max_state_age == DEADLINE
+    skip = {r["k"]: r for r in seen.skipped}
     for b in (100, 200):
-        first = min(k for k in matched if k > b)
-        during = set(range(b + 1, first))  # all skipped: nothing older answered later
-        assert during <= stale and len(during) >= 15, (b, first, sorted(during - stale))
+        first = min(k for k in matched if k > b and k not in late)  # the first one solved
+        during = set(range(b + 1, first))  # all skipped, none solved
+        assert during <= set(skip) and len(during) >= 15, (b, first, sorted(during - set(skip)))
+        for k in during:  # answered with the fallback exactly when it could not alias
+            young = skip[k]["newer"] < 13 and skip[k]["age"] < 0.060
+            old = skip[k]["newer"] >= 13 or skip[k]["age"] >= 0.065
+            assert (k in late) == skip[k]["answered"]
+            assert not (young and k not in late) and not (old and k in late), skip[k]
+            if k in late:
+                assert matched[k][1].mode.name == "FALLBACK_DEADLINE_MISS"
+                assert recs[k]["reason"] == ("superseded" if skip[k]["superseded"]
+                                             else "late_pickup"), (recs[k], skip[k])
+        assert len(during & late) >= 5 and len(during & stale) >= 5, (sorted(during & late),
+                                                                      sorted(during & stale))
+        # the late answers went out oldest first, before the fresh state's command
+        assert [t for k, (t, _) in sorted(matched.items()) if b < k <= first] == sorted(
+            t for k, (t, _) in matched.items() if b < k <= first)
         # the loop resumed 100 ms after the last state it knew > watchdog.state_timeout (50 ms
         # here) -> FAILSAFE (zero-force frames at its own cadence), then passive recovery
         assert matched[first][1].mode.name in ("FALLBACK_RECOVERING", "FALLBACK_STALE_INPUT")
@@ -232,9 +273,23 @@ def test_states_too_old_at_pick_up_are_skipped_counted_and_never_answered():
                 and t_b < t < matched[first][0]]
         assert all(m in FALLBACKS for m in _modes(seen, matched, range(first, first + 9)))
     (r251,) = [r for r in seen.skipped if r["k"] == 251]
-    assert not r251["superseded"] and r251["age"] > 0.05, r251  # too old, nothing newer
-    assert summary["stale_superseded"] >= 30 and summary["stale_age_max_ms"] > 50
+    assert not r251["superseded"] and r251["age"] > 0.065, r251  # too old, nothing newer
+    assert 251 in stale  # 19 periods old: never answered
+    assert summary["stale_superseded"] >= 30 and summary["stale_age_max_ms"] > 65
     assert summary["watchdog_faults"]["stale"] == summary["stale_skipped"]
+
+
+def test_skipped_states_are_left_unanswered_with_answer_skipped_off():
+    """Control for timing.answer_skipped (the test above can fail): switched off, the same
+    stall leaves every skipped state without a command."""
+    seen, summary, loop = run_daemon(160, loop_stall_seqs=[100], loop_stall_s=0.1,
+                                     timing={"answer_skipped": False})
+    matched = assert_all_passive(seen)
+    assert not late_answered(seen) and summary["stale_answered"] == 0
+    stale = stale_skipped(seen)
+    assert len(stale & set(range(101, 115))) >= 14
+    assert not stale & set(matched)
+    assert summary["fallbacks"].get("superseded", 0) == 0
 
 
 def test_without_the_age_limit_the_stalled_loop_answers_an_old_state():

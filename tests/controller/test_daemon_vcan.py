@@ -20,7 +20,8 @@ def test_vcan_every_command_passive_matched_and_on_time(vcan0):
     seen, summary, loop = run_daemon(300, interface="socketcan", channel=vcan0)
     matched = T.assert_all_passive(seen)  # incl.: nothing answered older than max_state_age
     stale = stale_skipped(seen)
-    assert summary["stale_skipped"] == len(stale) and not stale & set(matched)
+    assert summary["stale_skipped"] - summary["stale_answered"] == len(stale)
+    assert not stale & set(matched)
     missed = set(range(300)) - set(matched) - stale
     # Under User-Mode Linux on a loaded host the daemon can fall behind the 200 Hz stream: the
     # states it picks up too late are skipped as stale (never answered), and the kernel drops

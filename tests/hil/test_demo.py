@@ -52,13 +52,19 @@ def _answered_once_and_never_misattributed(run) -> None:
     a, p = run.audit.summary, run.node.summary["audit"]
     assert a["non_passive"] == 0 and p["non_passive"] == 0, (a, p)
     truth = [int(r["seq64"]) for r in run.extra["daemon_records"]]
-    # A state the loop picked up later than timing.max_state_age is skipped, never answered,
-    # and counted; every other state is answered exactly once.
-    skipped = [int(r["seq64"]) for r in run.extra["daemon_skips"]]
+    # A state the loop picked up later than timing.max_state_age (or superseded) is skipped,
+    # never solved, and counted; answered at once with a passive fallback (reason superseded /
+    # late_pickup) or, too old for that, not at all; every state answered at most once.
+    skips = run.extra["daemon_skips"]
+    skipped = [int(r["seq64"]) for r in skips if not r["answered"]]
+    late = {int(r["seq64"]) for r in skips if r["answered"]}
     assert not set(truth) & set(skipped), "a skipped state was answered"
+    assert late <= {int(r["seq64"]) for r in run.extra["daemon_records"]
+                    if r["reason"] in ("superseded", "late_pickup")}
     assert sorted(truth + skipped) == list(range(run.node.states_sent)), \
         "a state missed or answered twice"
-    assert len(skipped) == run.daemon["stale_skipped"]
+    assert len(skips) == run.daemon["stale_skipped"]
+    assert len(late) == run.daemon["stale_answered"]
     assert len(skipped) <= 0.1 * run.node.states_sent, skipped  # rare: a loaded machine
     assert a["unanswered_states"] <= len(skipped) + 2  # the last one(s) may land after the run
     answers = [r for r in run.node.commands if r.mode and r.mode not in
@@ -150,7 +156,8 @@ def test_demo_json_has_the_keys_and_a_readable_log(tmp_path, capsys):
     # of the shared machine can break a real-time run)
     from hil.commands.demo import demo_ok
 
-    assert obj["ok"] == demo_ok(obj["audit"], obj["daemon_skipped_states"])
+    assert obj["ok"] == demo_ok(obj["audit"], obj["daemon_skipped_unanswered"])
+    assert obj["daemon_skipped_unanswered"] <= obj["daemon_skipped_states"]
     assert rc == (0 if obj["ok"] else 1)
     assert obj["daemon_skipped_states"] == obj["daemon"]["stale_skipped"]
     assert obj["audit"]["non_passive"] == 0

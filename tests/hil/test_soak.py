@@ -148,17 +148,19 @@ def test_verdict_bounds_the_clock_slip_and_flags_ambiguous_answers():
 def test_states_the_daemon_skipped_are_cycles_without_a_command_with_their_cause():
     """A stale state the daemon skipped is a cycle left without a command: the verdict fails
     and names the causes from the daemon's own counts (nothing forgiven)."""
-    daemon = {"states": 1000, "unanswered_states": 12, "stale_skipped": 10,
-              "stale_superseded": 7, "stale_age_max_ms": 80.0}
+    daemon = {"states": 1000, "unanswered_states": 12, "stale_skipped": 14,
+              "stale_superseded": 7, "stale_answered": 4, "stale_age_max_ms": 80.0}
     r = _rep(unanswered_states=15)
     r["unanswered_by_cause"] = S.unanswered_causes(r["audit"], daemon)
     c = r["unanswered_by_cause"]
-    assert c["daemon_skipped_stale"] == 10 and c["daemon_skipped_too_old"] == 3
+    assert c["daemon_skipped_stale"] == 10 and c["daemon_skipped_too_old"] == 7
+    assert c["daemon_skipped_answered"] == 4
     assert c["daemon_not_answered_other"] == 2 and c["not_accounted_by_daemon"] == 3
     v = S.verdict(r)
     assert not v["ok"]
-    assert ("15 cycle(s) without a command: 10 skipped by the daemon as stale (7 of them "
-            "superseded), 2 not answered for bad input, 3 not accounted") in v["problems"][0]
+    assert ("15 cycle(s) without a command: 10 skipped by the daemon as stale and left "
+            "unanswered (7 skipped as superseded, 4 answered with a passive fallback), 2 not "
+            "answered for bad input, 3 not accounted") in v["problems"][0]
     assert S.unanswered_causes({"unanswered_states": 4}, {}) == {"total": 4}
 
 
