@@ -231,11 +231,14 @@ def mpc_stage_cost(states: np.ndarray, forces: np.ndarray, tyre_forces: np.ndarr
 
 
 def mpc_objective_on_plant(params: TruckParams, excitation: Any, controller: Controller,
-                           design: TruckParams | None = None, weights: Any = None) -> float:
+                           design: TruckParams | None = None, weights: Any = None,
+                           iso: bool = False) -> float:
     """Mean MPC stage cost over the controller samples at t >= t_start of a closed-loop run.
 
-    weights: controller.mpc.formulation.Weights (default Table B.1); the ISO-filtered b-pillar
-    terms (Weights.iso_outputs) are not scored (they need the MPC's filter states).
+    weights: controller.mpc.formulation.Weights (default Table B.1). ``iso``: add the
+    ISO-filtered b-pillar terms (Weights.iso_outputs; controller.mpc.objective.iso_terms, the
+    filter fits of the prediction run over the measured states); without them only the 21
+    design-model outputs are scored.
     """
     rec = RecordingController(controller)
     tr = run_closed_loop(params, excitation, rec, dt_ctrl=DT_CTRL, tau_c=TAU_C)
@@ -243,8 +246,14 @@ def mpc_objective_on_plant(params: TruckParams, excitation: Any, controller: Con
     X = np.asarray(rec.states)
     F = np.column_stack([np.interp(tc, tr.t, tr.damper_force[:, i]) for i in range(4)])
     TF = np.column_stack([np.interp(tc, tr.t, tr.tire_force_dyn[:, i]) for i in range(4)])
+    cost = mpc_stage_cost(X, F, TF, design, weights)
+    if iso:
+        from controller.mpc.formulation import Weights
+        from controller.mpc.objective import iso_terms
+
+        cost = cost + iso_terms(X, F, DT_CTRL, weights or Weights(), design)
     win = tc >= tr.t_start
-    return float(np.mean(mpc_stage_cost(X[win], F[win], TF[win], design, weights)))
+    return float(np.mean(cost[win]))
 
 
 def main(argv: list[str] | None = None) -> int:

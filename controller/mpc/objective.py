@@ -6,7 +6,8 @@ ISO 2631 Wk / Wd-filtered b-pillar accelerations that the tuned preset weights m
 them: the b-pillar accelerations of the design model (normalised, y = C x + D u from the
 measured states and the applied forces, rows 19-20) through the same filter fits the prediction
 uses (formulation.WK_FIT / WD_FIT), discretised with a zero-order hold at the controller period,
-squared and weighted. :func:`objective_on_plant` returns both means, without and with them.
+squared and weighted. ``hil.tuning.mpc_objective_on_plant(..., iso=True)`` adds them to the
+closed-loop score (the run and the judging belong to ``hil``).
 
     python -m controller.mpc.objective [--duration 15] [--seed 0] [--controllers mpc skyhook ...]
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -62,29 +62,10 @@ def iso_terms(states: np.ndarray, forces: np.ndarray, ts: float, weights: Weight
     return out
 
 
-def objective_on_plant(params: TruckParams, excitation: Any, controller: Any,
-                       weights: Weights = TUNED_WEIGHTS, design: TruckParams | None = None
-                       ) -> tuple[float, float]:
-    """(J without, J with the ISO terms): mean MPC stage cost over the controller samples at
-    t >= t_start of a closed-loop run (tau_c = Ts = 5 ms, as hil.tuning)."""
-    from hil.offline import run_closed_loop
-    from hil.tuning import DT_CTRL, TAU_C, RecordingController, mpc_stage_cost
-
-    rec = RecordingController(controller)
-    tr = run_closed_loop(params, excitation, rec, dt_ctrl=DT_CTRL, tau_c=TAU_C)
-    tc = np.asarray(tr.extra["controller_t"], dtype=float)
-    X = np.asarray(rec.states)
-    F = np.column_stack([np.interp(tc, tr.t, tr.damper_force[:, i]) for i in range(4)])
-    TF = np.column_stack([np.interp(tc, tr.t, tr.tire_force_dyn[:, i]) for i in range(4)])
-    base = mpc_stage_cost(X, F, TF, design, weights)
-    full = base + iso_terms(X, F, DT_CTRL, weights, design)
-    win = tc >= tr.t_start
-    return float(np.mean(base[win])), float(np.mean(full[win]))
-
-
 def main(argv: list[str] | None = None) -> int:
     from controller.registry import make_controller
     from hil.offline import PLANT_DT
+    from hil.tuning import mpc_objective_on_plant
     from plant.scenarios import build_scenario
 
     ap = argparse.ArgumentParser(prog="python -m controller.mpc.objective", description=__doc__,
@@ -98,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     exc = build_scenario("random-road", params, PLANT_DT, seed=args.seed, duration=args.duration)
     sys.stdout.write("| controller | J (21 outputs) | J (with ISO terms) |\n|---|---|---|\n")
     for name in args.controllers:
-        j0, j1 = objective_on_plant(params, exc, make_controller(name, params))
+        j0, j1 = (mpc_objective_on_plant(params, exc, make_controller(name, params),
+                                         weights=TUNED_WEIGHTS, iso=iso) for iso in (False, True))
         sys.stdout.write(f"| {name} | {j0:.2f} | {j1:.2f} |\n")
         sys.stdout.flush()
     return 0

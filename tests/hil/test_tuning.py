@@ -60,3 +60,23 @@ def test_mpc_stage_cost_of_tyre_forces_and_inputs_alone():
     np.testing.assert_allclose(c_tf, by_hand)
     c_u = mpc_stage_cost(x, u, np.zeros((n, 4)), p, w)
     assert np.all(c_u > w.u**2 * 1.0)  # the input term (u/u_max = 1) plus the accelerations
+
+
+def test_mpc_objective_on_plant_adds_the_iso_terms_only_when_asked():
+    """hil.tuning.mpc_objective_on_plant: ``iso=True`` adds the (non-negative) Wk/Wd b-pillar
+    terms, so the score rises with their weights > 0 and stays the same with them at 0."""
+    from controller.registry import make_controller
+    from hil.offline import PLANT_DT
+    from hil.tuning import mpc_objective_on_plant
+    from plant.scenarios import build_scenario
+
+    p = load_params()
+    exc = build_scenario("random-road", p, PLANT_DT, seed=0, duration=1.0)
+    w_iso = Weights(bpillar_z_wk=3.0, bpillar_x_wd=2.0)
+    w_none = Weights(bpillar_z_wk=0.0, bpillar_x_wd=0.0)
+    j = {(name, iso): mpc_objective_on_plant(p, exc, make_controller("passive", p),
+                                             weights=w, iso=iso)
+         for name, w in (("iso", w_iso), ("none", w_none)) for iso in (False, True)}
+    assert j[("iso", True)] > j[("iso", False)] * 1.001
+    assert j[("none", True)] == pytest.approx(j[("none", False)], rel=1e-12)
+    assert j[("iso", False)] == pytest.approx(j[("none", False)], rel=1e-12)
