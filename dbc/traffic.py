@@ -2,7 +2,8 @@
 
 Not the plant: each state is a sum of sines (body ~1.5 Hz, axles ~10 Hz) with amplitudes well
 inside the DBC ranges, and the controller answers every state with the passive law
-u = -c_pass * v (c_pass = 15 kN*s/m, the passive reference damper), quantised on the wire,
+u = -clip(c_pass * v, +-F_b) (c_pass = 15 kN*s/m, blow-off F_b = 15 kN: the passive reference
+damper of tractor_semitrailer.yaml, digressive), quantised on the wire,
 ``latency`` after the state. Damper status at 20 Hz, controller status at 10 Hz, as in the DBC.
 
     python -m dbc.traffic tests/fixtures/traffic_1s.log [--duration 1.0]
@@ -30,6 +31,7 @@ from dbc.logs import write_messages
 from plant.state import DEFL_RATE, N_STATES
 
 C_PASSIVE = 15.0e3  # N*s/m, passive reference damper (tractor_semitrailer.yaml front_damping)
+F_BLOWOFF = 15.0e3  # N, its blow-off force (tractor_semitrailer.yaml damper_blowoff_force)
 # Amplitude per state (STATE_NAMES order): deflections, cab, twist, axles; then rates.
 _AMP = np.array([0.03, 0.03, 0.035, 0.035, 0.02, 0.02, 0.015, 0.01, 0.02, 0.02, 0.025,
                  0.6, 0.6, 0.7, 0.7, 0.2, 0.2, 0.15, 0.1, 0.8, 0.8, 1.0])
@@ -64,12 +66,12 @@ def simulated_traffic(duration: float = 1.0, latency: float = 6e-4, t0: float = 
         q = ctrl.quantize_state(st)  # the controller sees what was sent
         cmd = DamperCommand(seq=q.seq, forces=-C_PASSIVE * q.x[DEFL_RATE],
                             mode=CommandMode.PASSIVE)
-        cmd.forces = np.clip(cmd.forces, -12e3, 12e3)
+        cmd.forces = np.clip(cmd.forces, -F_BLOWOFF, F_BLOWOFF)
         out.append(ctrl.encode_command(cmd, timestamp=frames[-1].timestamp + latency))
         applied = ctrl.quantize_command(cmd).forces
         if k % 10 == 9:
             out.append(plant.encode_damper_status(
-                DamperStatus(forces=applied, saturated=np.abs(applied) >= 12e3,
+                DamperStatus(forces=applied, saturated=np.abs(applied) >= F_BLOWOFF,
                              mode=DamperMode.COMMANDED), timestamp=t + 3.5e-3))
         if k % 20 == 19:
             out.append(ctrl.encode_controller_status(

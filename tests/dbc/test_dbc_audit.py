@@ -23,7 +23,7 @@ def test_fixture_every_command_matched_once():
     # Each command answers the state it was computed from (passive law on the sent state).
     for m in j.matched[:20]:
         v = m.state.x[11:15]
-        np.testing.assert_allclose(m.command.forces, np.clip(-15e3 * v, -12e3, 12e3), atol=8.0)
+        np.testing.assert_allclose(m.command.forces, np.clip(-15e3 * v, -15e3, 15e3), atol=8.0)
 
 
 def test_dropped_and_stale_commands():
