@@ -742,14 +742,22 @@ def unanswered_causes(audit: dict[str, Any], daemon: dict[str, Any]) -> dict[str
 
 def alias_check(daemon: dict[str, Any], period: float = 0.005) -> dict[str, Any]:
     """The log audit attributes an answer to the newest state of its 4-bit sequence, relying
-    on the daemon never sending one 14 periods or more after its state arrived (it checks the
-    age at pick-up; a stall between pick-up and send could break it). The daemon's own
-    latency maximum (arrival from the kernel timestamp to send) says whether it held."""
-    lat = (daemon or {}).get("latency") or {}
-    mx = lat.get("max_ms")
+    on the daemon never sending one 14 periods or more after its state arrived. The daemon
+    enforces that with an age check right before each send (no answer 13 periods old or more
+    is sent): ``answer_age_max_ms`` in its summary, the oldest answer at that check, is the
+    basis. ``daemon_latency_max_ms`` (arrival to the return of the send, its own clock) is
+    reported beside it: a stall inside or after the send call inflates it without the frame
+    being late on the bus (the bus latency is the audit's). An answer that did alias would
+    also show in the audit as ambiguous, out of order or duplicated (the verdict checks
+    those). Daemons without the key: the latency maximum is the basis."""
+    d = daemon or {}
+    mx = (d.get("latency") or {}).get("max_ms")
+    age = d.get("answer_age_max_ms")
+    basis = "answer_age_max_ms" if age is not None else "daemon_latency_max_ms"
+    value = age if age is not None else mx
     limit = 14 * period * 1e3
-    return {"daemon_latency_max_ms": mx, "limit_ms": limit,
-            "ok": None if mx is None else bool(mx < limit)}
+    return {"daemon_latency_max_ms": mx, "answer_age_max_ms": age, "basis": basis,
+            "limit_ms": limit, "ok": None if value is None else bool(value < limit)}
 
 
 def allowed_unanswered(inj: dict[str, Any] | None) -> int:
@@ -807,7 +815,8 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
                         "answer before")
     al = rep.get("alias_check") or {}
     if al.get("ok") is False:
-        problems.append(f"the daemon sent an answer {al['daemon_latency_max_ms']:.1f} ms after "
+        value = al.get(al.get("basis") or "daemon_latency_max_ms")
+        problems.append(f"the daemon sent an answer {value:.1f} ms after "
                         f"its state arrived (>= {al['limit_ms']:g} ms: it could carry a newer "
                         "state's 4-bit sequence)")
     problems += rep["memory"]["over_limit"]

@@ -346,6 +346,8 @@ class ControlLoop:
             st.late_unsent += 1
             self._skip_stale(ev, seq64, now, age_at_send, False, counted_state=True)
             return
+        if age_at_send > st.answer_age_max:
+            st.answer_age_max = age_at_send
         sent = self._send(msg)
         t_sent = self.clock()
         # ---- the cycle is over: bookkeeping only ----
@@ -408,13 +410,16 @@ class ControlLoop:
         mode = (CommandMode.FAULT_LATCHED if self.wd.mode == W.Mode.FAULT
                 else CommandMode.FALLBACK_DEADLINE_MISS)
         msg = self._encode(forces, mode, ev.seq)
-        if self.clock() - t_arr >= self.alias_age:
+        age = self.clock() - t_arr
+        if age >= self.alias_age:
             self._reuse_counter = msg.data[1] & 0x0F
             return False
+        st = self.stats
+        if age > st.answer_age_max:
+            st.answer_age_max = age
         sent = self._send(msg)
         t_sent = self.clock()
         self.safety.record(forces, t_sent)
-        st = self.stats
         reason = "superseded" if superseded else "late_pickup"
         st.stale_answered += 1
         self._count_command(ev.seq, t_arr, t_sent, mode, reason)

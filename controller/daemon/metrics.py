@@ -77,6 +77,7 @@ class Stats:
     stale_answered: int = 0  # ... of them answered at once with a passive fallback
     stale_age_max: float = 0.0  # s, oldest of them
     late_unsent: int = 0  # answers not sent: older than the alias window at the send (stall)
+    answer_age_max: float = 0.0  # s, oldest answer sent, at its last age check before the send
     deadline_misses: int = 0  # a command put on the bus after its deadline
     unknown_frames: int = 0
     own_id_frames: int = 0
@@ -112,6 +113,7 @@ class Stats:
             "stale_answered": self.stale_answered,
             "stale_age_max_ms": self.stale_age_max * 1e3,
             "late_unsent": self.late_unsent,
+            "answer_age_max_ms": self.answer_age_max * 1e3,
             "deadline_misses": self.deadline_misses,
             "unknown_frames": self.unknown_frames,
             "own_id_frames": self.own_id_frames,

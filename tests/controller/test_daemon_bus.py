@@ -275,6 +275,11 @@ def test_states_too_old_at_pick_up_are_skipped_counted_and_never_solved():
     (r251,) = [r for r in seen.skipped if r["k"] == 251]
     assert not r251["superseded"] and r251["age"] > 0.065, r251  # too old, nothing newer
     assert 251 in stale  # 19 periods old: never answered
+    # the oldest answer at its last check before the send: inside the alias window, and at
+    # least the pick-up age of every solved answer
+    solved = [r["t_start"] - r["t_arrival"] for r in seen.records if r["reason"] not in
+              LATE_REASONS]
+    assert max(solved) * 1e3 - 1e-6 <= summary["answer_age_max_ms"] < 65.0
     assert summary["stale_superseded"] >= 30 and summary["stale_age_max_ms"] > 65
     assert summary["watchdog_faults"]["stale"] == summary["stale_skipped"]
 

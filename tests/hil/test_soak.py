@@ -171,6 +171,11 @@ def test_alias_check_fails_a_daemon_answer_older_than_14_periods():
     r["alias_check"] = S.alias_check({"latency": {"max_ms": 71.0}})
     assert "71.0 ms after its state arrived" in S.verdict(r)["problems"][0]
     assert S.alias_check({})["ok"] is None and S.verdict(_rep())["ok"]
+    # the daemon's age at its last check before the send is the basis when it reports it
+    al = S.alias_check({"latency": {"max_ms": 71.5}, "answer_age_max_ms": 64.9})
+    assert al["ok"] and al["basis"] == "answer_age_max_ms" and al["daemon_latency_max_ms"] == 71.5
+    r["alias_check"] = S.alias_check({"latency": {"max_ms": 60.0}, "answer_age_max_ms": 70.2})
+    assert "70.2 ms after its state arrived" in S.verdict(r)["problems"][0]
 
 
 def test_running_plant_audit_counts_ambiguous_apart_from_unmatched():
