@@ -506,6 +506,8 @@ class ControlLoop:
             return
         if w.ready:
             w.drain(self.clock)  # late answers also in cycles that did not ask (not ACTIVE)
+        if getattr(w, "_dying", None):
+            w.reap()  # a solver process killed by a restart, once it has exited (non-blocking)
         if now - self._last_restart < self.cfg.timing.worker_restart_after:
             return  # back off: at most one restart per worker_restart_after
         dead = w._proc is not None and not w._proc.is_alive()

@@ -261,6 +261,7 @@ class SolverWorker:
         self.failed = ""
         self._discard: set[int] = set()
         self.controller_info: dict = {}  # the controller's design timing (controller_timing)
+        self._dying: list = []  # killed processes not reaped yet (kill(wait=0))
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, wait: float | None = 60.0) -> None:
@@ -320,19 +321,36 @@ class SolverWorker:
         if self._proc.is_alive():
             self.kill()
         self._proc = None
+        for p in self._dying:  # killed by a restart: they exit now, reaped here
+            p.join(timeout)
+        self.reap()
 
-    def kill(self) -> None:
-        """SIGKILL our own child (a solver stuck in C cannot be stopped any other way)."""
+    def kill(self, wait: float = 1.0) -> None:
+        """SIGKILL our own child (a solver stuck in C cannot be stopped any other way).
+        ``wait``: s to wait for it to be reaped; 0: do not wait (it is reaped later, by
+        :meth:`reap`: a killed 76 MB process can take a second to exit inside UML, and the
+        control loop must not stand still meanwhile)."""
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
-            self._proc.join(1.0)
+            if wait > 0:
+                self._proc.join(wait)
+            else:
+                self._dying.append(self._proc)
         if self._conn is not None:
             self._conn.close()
             self._conn = None
 
+    def reap(self) -> int:
+        """Reap killed workers that have exited (non-blocking); returns how many are left."""
+        self._dying = [p for p in self._dying if p.is_alive()]
+        return len(self._dying)
+
     def restart(self) -> None:
-        """Kill a hung worker and start a fresh one without waiting (poll ``poll_ready``)."""
-        self.kill()
+        """Kill a hung worker and start a fresh one, waiting for neither (the old one is
+        reaped later, the new one is polled with ``poll_ready``): called from the control
+        loop, which keeps sending fallbacks meanwhile."""
+        self.kill(wait=0.0)
+        self.reap()
         self.restarts += 1
         self.start(wait=None)
 

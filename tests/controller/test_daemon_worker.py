@@ -1,0 +1,74 @@
+"""controller/daemon/worker.py: restarting a hung solver process must not stall the loop."""
+
+from __future__ import annotations
+
+import os
+import time
+
+from controller.daemon.config import load_config
+from controller.daemon.main import worker_spec
+from controller.daemon.worker import SolverWorker
+
+
+class _SlowToDie:
+    """A process handle whose reaping takes ``exit_s`` after SIGKILL (as a killed 76 MB
+    process inside User-Mode Linux: ~1 s)."""
+
+    def __init__(self, exit_s: float) -> None:
+        self.exit_s, self.t_kill = exit_s, None
+        self.pid = 12345
+
+    def kill(self) -> None:
+        self.t_kill = time.monotonic()
+
+    def is_alive(self) -> bool:
+        return self.t_kill is None or time.monotonic() - self.t_kill < self.exit_s
+
+    def join(self, timeout: float | None = None) -> None:
+        if self.t_kill is not None:
+            time.sleep(max(0.0, min(timeout or 1e9, self.exit_s - (time.monotonic()
+                                                                   - self.t_kill))))
+
+
+def _worker() -> SolverWorker:
+    cfg = load_config(None, {"controller": {"name": "passive", "executor": "process"}})
+    return SolverWorker(worker_spec(cfg))
+
+
+def test_restart_kills_without_waiting_for_the_exit_and_reaps_later(monkeypatch):
+    w = _worker()
+    old = _SlowToDie(0.3)
+    w._proc = old
+    started = []
+    monkeypatch.setattr(w, "start", lambda wait=None: started.append(wait))
+    t0 = time.monotonic()
+    w.restart()
+    assert time.monotonic() - t0 < 0.05  # the old code joined the killed process for 1 s
+    assert old.t_kill is not None and started == [None] and w.restarts == 1
+    assert w.reap() == 1  # still exiting: kept
+    time.sleep(0.35)
+    assert w.reap() == 0  # exited: reaped, forgotten
+    # a plain kill (shutdown) still waits for the exit
+    slow = _SlowToDie(0.2)
+    w._proc = slow
+    t0 = time.monotonic()
+    w.kill()
+    assert time.monotonic() - t0 >= 0.15
+
+
+def test_restart_of_a_real_solver_process_reaps_the_old_one():
+    w = _worker()
+    w.start(wait=60)
+    old_pid = w.pid
+    w.restart()
+    assert w.pid != old_pid
+    deadline = time.monotonic() + 20
+    while not w.poll_ready(0.1):
+        assert time.monotonic() < deadline, "new solver process not ready"
+    while w.reap() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert w.reap() == 0
+    # reaped: no zombie left with the old pid
+    assert not os.path.exists(f"/proc/{old_pid}") or "zombie" not in open(
+        f"/proc/{old_pid}/status").read().lower()
+    w.stop()
