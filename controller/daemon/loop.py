@@ -70,7 +70,10 @@ def setup_realtime(cfg: DaemonConfig) -> RealtimeReport:
             warnings.append(f"realtime.cpu_affinity {list(rt.cpu_affinity)} not applied: {exc}")
     if rt.sched_fifo:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.priority))
+            # reset-on-fork: a solver process (re)started from this thread begins at
+            # SCHED_OTHER (it takes its own priority once built: worker.normal_priority)
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                                  os.sched_param(rt.priority))
             fifo = True
         except (OSError, AttributeError) as exc:
             warnings.append(f"realtime.sched_fifo (priority {rt.priority}) not permitted: {exc};"

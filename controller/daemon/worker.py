@@ -161,14 +161,29 @@ def apply_realtime(spec: WorkerSpec) -> None:
             pass
 
 
+def normal_priority() -> None:
+    """Back to SCHED_OTHER if the calling process runs at a real-time policy (always
+    permitted). The solver process builds its controller (seconds inside UML) at normal
+    priority and takes its SCHED_FIFO priority only when ready: a restart from the control
+    loop's thread (SCHED_FIFO, reset-on-fork normally keeps it from inheriting it) must never
+    run the build at the loop's own priority, where it would starve the loop."""
+    try:
+        policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+        if policy in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_main(conn, spec: WorkerSpec) -> None:  # pragma: no cover - runs in the child
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     try:
-        apply_realtime(spec)
+        normal_priority()
         ctrl, budget_attr = build_warm_controller(spec)
         gc.collect()
         gc.freeze()
         gc.disable()
+        apply_realtime(spec)
     except BaseException as exc:  # report why, then exit
         msg = f"{type(exc).__name__}: {exc}".encode()[:4000]
         conn.send_bytes(bytes([K_FAIL]) + msg)

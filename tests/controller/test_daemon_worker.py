@@ -72,3 +72,58 @@ def test_restart_of_a_real_solver_process_reaps_the_old_one():
     assert not os.path.exists(f"/proc/{old_pid}") or "zombie" not in open(
         f"/proc/{old_pid}/status").read().lower()
     w.stop()
+
+
+def _in_thread(fn):
+    import threading
+
+    out: dict = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the test's thread
+            out["error"] = exc
+
+    th = threading.Thread(target=run)
+    th.start()
+    th.join(30)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def test_a_process_started_from_the_realtime_loop_thread_begins_at_normal_priority():
+    """The loop thread's SCHED_FIFO carries reset-on-fork: a solver process restarted from it
+    does not build its controller at the loop's priority (inside UML that starved the loop for
+    ~1 s per restart); worker.normal_priority drops a real-time policy in any case."""
+    import subprocess
+
+    import pytest
+
+    from controller.daemon.loop import setup_realtime
+    from controller.daemon.worker import normal_priority
+
+    cfg = load_config(None, {"realtime": {"sched_fifo": True, "priority": 10}})
+
+    def check():
+        rep = setup_realtime(cfg)
+        if not rep.sched_fifo:
+            return None
+        mine = os.sched_getscheduler(0)
+        child = subprocess.Popen(["sleep", "2"])
+        try:
+            theirs = os.sched_getscheduler(child.pid)
+        finally:
+            child.kill()
+            child.wait()
+        normal_priority()
+        return mine, theirs, os.sched_getscheduler(0)
+
+    res = _in_thread(check)
+    if res is None:
+        pytest.skip("SCHED_FIFO not permitted here")
+    mine, theirs, after = res
+    assert mine & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+    assert theirs == os.SCHED_OTHER
+    assert after == os.SCHED_OTHER
