@@ -509,8 +509,7 @@ class ControlLoop:
             return
         if w.ready:
             w.drain(self.clock)  # late answers also in cycles that did not ask (not ACTIVE)
-        if getattr(w, "_dying", None):
-            w.reap()  # a solver process killed by a restart, once it has exited (non-blocking)
+        w.reap()  # a solver process killed by a restart, once it has exited (non-blocking)
         if now - self._last_restart < self.cfg.timing.worker_restart_after:
             return  # back off: at most one restart per worker_restart_after
         dead = w._proc is not None and not w._proc.is_alive()
@@ -562,15 +561,20 @@ class ControlLoop:
                 continue
             events += self.wire.feed(msg, t_read)
         # sequence steps from each state to the newest of the batch (a burst of states read
-        # at once: an older one is answered only while fewer than ALIAS_STEPS newer ones exist)
+        # at once: an older one is answered only while fewer than ALIAS_STEPS newer ones
+        # exist). Counted only over an unbroken chain (+1 each): behind a gap or a repeat
+        # the distance is not known (lost states count too, and mod 15 a gap of 16 looks
+        # like 1), so such a state counts as too far (left unanswered).
         newer: dict[int, int] = {}
-        steps, nxt = 0, None
+        steps, nxt, broken = 0, None, False
         for i in range(len(events) - 1, -1, -1):
             ev = events[i]
             if isinstance(ev, StateEvent):
                 if nxt is not None:
-                    steps += (nxt - ev.seq) % self.wire.seq_modulus
-                newer[i], nxt = steps, ev.seq
+                    d = (nxt - ev.seq) % self.wire.seq_modulus
+                    broken |= d != 1
+                    steps += d
+                newer[i], nxt = (ALIAS_STEPS if broken else steps), ev.seq
         last = max(newer, default=-1)
         for i, ev in enumerate(events):
             if isinstance(ev, StateEvent):

@@ -357,7 +357,8 @@ class SolverWorker:
 
     def reap(self) -> int:
         """Reap killed workers that have exited (non-blocking); returns how many are left."""
-        self._dying = [p for p in self._dying if p.is_alive()]
+        if self._dying:  # (nothing allocated in the usual case: called after every cycle)
+            self._dying = [p for p in self._dying if p.is_alive()]
         return len(self._dying)
 
     def restart(self) -> None:
@@ -610,6 +611,10 @@ class ThreadWorker:
         self.kill()
         self.restarts += 1
         self.start(wait=None)
+
+    def reap(self) -> int:
+        """Nothing to reap (a thread is abandoned, not killed): the SolverWorker interface."""
+        return 0
 
     @property
     def pid(self) -> int | None:

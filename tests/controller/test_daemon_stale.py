@@ -114,3 +114,62 @@ def test_an_answer_stalled_past_the_alias_window_before_its_send_is_not_sent():
     assert steps == {1}, steps  # every transmitted command +1, the unsent one left no gap
     loop2, answered2, skipped2, _ = _stalled_send_rig(8, lockstep=True)
     assert 8 in answered2 and not skipped2 and loop2.summary()["late_unsent"] == 0
+
+
+def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
+    """A state superseded in one read (batch) gets the passive fallback at once when the states
+    after it in the batch follow it +1 each; behind a gap (states lost between) the number of
+    newer states is not known (mod 15 a gap of 16 looks like 1): left unanswered."""
+    import time
+
+    import can
+
+    from controller.daemon.config import load_config
+    from controller.daemon.logs import JsonLog
+    from controller.daemon.loop import ControlLoop
+    from controller.daemon.main import worker_spec
+    from controller.daemon.wire import DbcWire
+    from controller.daemon.worker import make_worker
+    from dbc.codec import Codec
+    from hil.benchmarks.loop import _states
+    from tests.controller.daemon_bus import PARAMS
+
+    ch = "superseded-chain"
+    cfg = load_config(None, {
+        "bus": {"interface": "virtual", "channel": ch},
+        "controller": {"name": "passive", "executor": "inline"},
+        "observability": {"metrics_port": 0, "systemd_notify": False},
+        "watchdog": {"recover_cycles": 3, "late_after": 0.5, "state_timeout": 1.0}})
+    bus = can.Bus(interface="virtual", channel=ch)
+    worker = make_worker(cfg, worker_spec(cfg))
+    worker.start()
+    loop = ControlLoop(cfg, bus, DbcWire(), worker, PARAMS, JsonLog("error"))
+    recs: list[dict] = []
+    loop.on_command = lambda msg, r: recs.append(r)
+    states = _states(40, Codec())
+
+    def feed(ks):
+        batch = []
+        now = time.time()
+        for k in ks:
+            for m in states[k]:
+                m.timestamp = now
+                batch.append(m)
+        loop.on_frames(batch, loop.clock())
+
+    try:
+        for k in range(10):
+            feed([k])
+        feed([10, 11, 12])  # unbroken: 10 and 11 answered at once, 12 solved
+        by = {r["seq"]: r["reason"] for r in recs[-3:]}
+        assert len(recs) == 13 and by == {10: "superseded", 11: "superseded", 12: ""}, by
+        for k in range(13, 20):
+            feed([k])
+        n = len(recs)
+        feed([20, 23])  # 21, 22 lost: 20 is behind a gap
+        new = recs[n:]
+        assert [r["seq"] for r in new] == [23 % 15], [(r["seq"], r["reason"]) for r in new]
+        assert loop.stats.stale_skipped >= 3 and loop.stats.stale_answered == 2
+    finally:
+        worker.stop()
+        bus.shutdown()
