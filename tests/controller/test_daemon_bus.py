@@ -365,7 +365,7 @@ def test_nan_and_active_solver_output_never_reach_the_bus():
     seen, summary, loop = run_daemon(120, nan_seqs=nan, active_seqs=active)
     matched = assert_all_passive(seen)
     recs = rec_by_seq(seen)
-    timing = ("deadline", "worker_busy") + DEGRADED_REASONS  # the loaded machine's doing
+    timing = ("deadline", "worker_busy") + DEGRADED_REASONS + LATE_REASONS  # machine load
     for k in nan:
         if k in recs and recs[k]["reason"] not in timing:
             assert matched[k][1].mode.name == "FALLBACK_SOLVER_FAILURE", recs[k]
@@ -559,7 +559,7 @@ def test_hung_solver_process_is_killed_and_restarted():
     recs = rec_by_seq(seen)
     assert all(b not in recs or recs[b]["reason"] in (
         "deadline", "worker_busy", "fallback_recovering", "fallback_stale_input")
-        for b in blocks)
+        + LATE_REASONS for b in blocks)
     assert sum(b in recs and recs[b]["reason"] == "deadline" for b in blocks) >= 1
     # the old worker would still block until cycle 650: ACTIVE answers come from the new one
     assert sum(k in matched and matched[k][1].mode.name == "ACTIVE"

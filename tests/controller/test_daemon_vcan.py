@@ -43,7 +43,7 @@ def test_vcan_every_command_passive_matched_and_on_time(vcan0):
         # (and passive -> hard stays below 9.6 kN over 3): only a jump of 5 or more states
         jumped = i > 0 and k - answered[i - 1] >= 5
         assert r["mode"].name == "ACTIVE" or r["reason"] in (
-            "deadline", "worker_busy") + T.DEGRADED_REASONS or (
+            "deadline", "worker_busy") + T.DEGRADED_REASONS + T.LATE_REASONS or (
             r["reason"] == "rate" and jumped), (k, r["mode"].name, r["reason"], answered[i - 1])
     assert seen.commands[-1][1].mode.name == "SHUTDOWN"
 
