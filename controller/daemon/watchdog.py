@@ -159,8 +159,9 @@ class InputWatchdog:
         return self.mode, True
 
     def on_skipped(self, t: float, seq: int) -> Mode:
-        """A clean state the loop skipped unanswered because it picked it up too late (stale)
-        or already held a newer one (superseded). Counted as STALE; it keeps the sequence and
+        """A clean state the loop skipped (not solved; at most answered by the passive
+        fallback) because it picked it up too late (stale) or already held a newer one
+        (superseded). Counted as STALE; it keeps the sequence and
         arrival continuity (so the next state is not a gap) and it is valid input (its arrival
         refreshes ``last_valid_t``): a skip does not degrade the daemon, it is the daemon's
         lag, not bad input. FAILSAFE still follows when the newest state known, answered or
