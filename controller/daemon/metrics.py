@@ -72,8 +72,8 @@ class Stats:
     input_faults: Counter = field(default_factory=Counter)  # by kind
     safety_rejections: Counter = field(default_factory=Counter)  # by reason
     unanswered: int = 0  # states not answered (repeated / bad content / stale)
-    stale_skipped: int = 0  # states older than timing.max_state_age at pick-up: not answered
-    stale_superseded: int = 0  # ... of them: a newer state was read in the same batch
+    stale_skipped: int = 0  # states too old at pick-up or superseded: not solved
+    stale_superseded: int = 0  # ... of them superseded: a newer state read in the same batch
     stale_answered: int = 0  # ... of them answered at once with a passive fallback
     stale_age_max: float = 0.0  # s, oldest of them
     late_unsent: int = 0  # answers not sent: older than the alias window at the send (stall)

@@ -343,8 +343,8 @@ class SolverWorker:
     def kill(self, wait: float = 1.0) -> None:
         """SIGKILL our own child (a solver stuck in C cannot be stopped any other way).
         ``wait``: s to wait for it to be reaped; 0: do not wait (it is reaped later, by
-        :meth:`reap`: a killed 76 MB process can take a second to exit inside UML, and the
-        control loop must not stand still meanwhile)."""
+        :meth:`reap`: joining here could hold the control loop for up to ``wait``, and
+        a killed process can be slow to exit inside UML)."""
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             if wait > 0:

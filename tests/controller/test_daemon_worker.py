@@ -11,8 +11,8 @@ from controller.daemon.worker import SolverWorker
 
 
 class _SlowToDie:
-    """A process handle whose reaping takes ``exit_s`` after SIGKILL (as a killed 76 MB
-    process inside User-Mode Linux: ~1 s)."""
+    """A process handle whose reaping takes ``exit_s`` after SIGKILL (a process that is
+    slow to exit, as inside User-Mode Linux)."""
 
     def __init__(self, exit_s: float) -> None:
         self.exit_s, self.t_kill = exit_s, None
