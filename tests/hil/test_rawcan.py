@@ -114,7 +114,11 @@ def test_lean_recorder_logs_every_frame_readable_by_the_audit(vcan0, tmp_path):
             tx.send_many([_msg(i) for i in range(5)])
     finally:
         tx.shutdown()
-    time.sleep(0.1)
+    # the recorder wakes every 20 ms and flushes per batch: wait (bounded) until all 1000
+    # lines are in (inside a loaded UML 0.1 s was once not enough for the last frame)
+    t_end = time.monotonic() + 10
+    while time.monotonic() < t_end and log.read_text().count("\n") < 1000:
+        time.sleep(0.05)
     p.send_signal(signal.SIGTERM)
     assert p.wait(30) == 0
     msgs = list(can.CanutilsLogReader(str(log)))
