@@ -54,6 +54,7 @@ CAN_RAW_RECV_OWN_MSGS = getattr(socket, "CAN_RAW_RECV_OWN_MSGS", 4)
 CAN_RAW_FD_FRAMES = getattr(socket, "CAN_RAW_FD_FRAMES", 5)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # ancillary uint32: frames the kernel dropped
 RCVBUF_BYTES = 8 << 20
 FRAME = struct.Struct("=IB3x8s")  # struct can_frame: can_id, len, pad/res0/len8_dlc, data
 FD_FRAME = struct.Struct("=IBBxx64s")  # struct canfd_frame: can_id, len, flags, res0/1, data
@@ -70,6 +71,20 @@ def kernel_timestamp(ancillary: Iterable[tuple[int, int, bytes]]) -> tuple[int, 
             sec, nsec = _TIMESPEC.unpack_from(val)
             return sec, nsec
     return 0, 0
+
+
+_U32 = struct.Struct("=I")
+CMSG_SPACE_DROPS = CMSG_SPACE + socket.CMSG_SPACE(_U32.size)  # timestamp + drop counter
+
+
+def kernel_drops(ancillary: Iterable[tuple[int, int, bytes]]) -> int | None:
+    """The socket's count of frames dropped for a full receive queue (``SO_RXQ_OVFL``,
+    cumulative since the socket opened), or None when the ancillary data carries none (the
+    kernel attaches it only once the count is non-zero)."""
+    for level, typ, val in ancillary:
+        if level == socket.SOL_SOCKET and typ == SO_RXQ_OVFL and len(val) >= _U32.size:
+            return int(_U32.unpack_from(val)[0])
+    return None
 
 
 def can_filter_bytes(ids: Iterable[tuple[int, bool]]) -> bytes:
@@ -112,11 +127,12 @@ def python_can_filter_bytes(filters: Sequence[Mapping[str, Any]]) -> bytes:
 
 def open_raw_socket(channel: str, filters: bytes | None = None, rcvbuf: int = RCVBUF_BYTES,
                     timestamps: bool = True, receive_own_messages: bool = False,
-                    fd: bool = False) -> socket.socket:
+                    fd: bool = False, drops: bool = False) -> socket.socket:
     """A raw CAN socket bound to ``channel``: kernel ``filters`` (``struct can_filter[]`` bytes;
     None admits everything, b"" nothing), ``SO_TIMESTAMPNS``, a receive buffer of ``rcvbuf``
-    bytes (forced when permitted). Raises OSError (AF_CAN missing: EAFNOSUPPORT; no such
-    interface: ENODEV)."""
+    bytes (forced when permitted), with ``drops`` the ``SO_RXQ_OVFL`` drop counter in the
+    ancillary data (``kernel_drops``; room: ``CMSG_SPACE_DROPS``). Raises OSError (AF_CAN
+    missing: EAFNOSUPPORT; no such interface: ENODEV)."""
     sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     try:
         if filters is not None:
@@ -127,6 +143,8 @@ def open_raw_socket(channel: str, filters: bytes | None = None, rcvbuf: int = RC
             sock.setsockopt(SOL_CAN_RAW, CAN_RAW_FD_FRAMES, 1)
         if timestamps:
             sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        if drops:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
         for opt in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
             try:
                 sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)

@@ -4,8 +4,9 @@ and hand back only good data. Nothing here raises into the caller's loop.
 - ``FrameReceiver.check(msg) -> FrameResult``: the per-frame verdict for any frame, with the P11
   counter rule applied per message (its own alive-counter history per DBC message).
 - ``StateReceiver.feed(msg) -> TruckStateFrame | None``: assembles one consistent state from
-  the five TruckState frames of one cycle (same counter = same sequence number); frames of a
-  cycle that never completes are dropped (``incomplete_cycles``).
+  the five TruckState frames of one cycle (same counter = same sequence number, bus timestamps
+  within ``max_spread``); frames of a cycle that never completes are dropped
+  (``incomplete_cycles``).
 - ``CommandReceiver.feed(msg) -> DamperCommand | None``: the plant / damper ECU side.
 
 Statuses are counted per message name (unknown ids under ``"UNKNOWN"``): ``counts[name][status]``.
@@ -136,17 +137,28 @@ class FrameReceiver:
 
 
 class StateReceiver(FrameReceiver):
-    """Assembles TruckStateFrames; other frames are checked and counted, then ignored."""
+    """Assembles TruckStateFrames; other frames are checked and counted, then ignored.
+
+    max_spread (s, default one cycle): the frames of one cycle must carry bus timestamps at most
+    this far apart. The counter alone cannot tell a cycle from the one 15 cycles later (same
+    4-bit value): after a loss (a full receive buffer, a stalled reader), the partial frames of
+    an old cycle would otherwise complete with frames of a later cycle of the same counter -
+    a state mixing signals 75 ms apart, e.g. an old damper velocity under new positions. The
+    sender writes the five frames back to back (microseconds apart on vcan; about 1.5 ms for
+    five 29-bit frames at 500 kbit/s), and a cycle of the same counter is at least 15 state
+    gaps later. Frames without a timestamp (0) are not judged."""
 
     def __init__(self, codec: Codec | None = None, max_delta_counter: int = 3,
-                 timeout: float | None = None) -> None:
+                 timeout: float | None = None, max_spread: float = dbm.CYCLE) -> None:
         super().__init__(codec, max_delta_counter, timeout)
+        self.max_spread = float(max_spread)
         c = self.codec
         self._slot = {c.layouts[n].name: i for i, n in enumerate(dbm.STATE_MESSAGES)}
         self._offsets = np.concatenate([[0], np.cumsum(
             [len(c.layouts[n].signals) for n in dbm.STATE_MESSAGES])])
         self._pending: dict[int, tuple[int, list[float], float]] = {}
         self.completed = 0
+        self.cycle_starts = 0  # frames that opened a new pending cycle
         self.incomplete_cycles = 0
         self.last_result: FrameResult | None = None
 
@@ -165,9 +177,15 @@ class StateReceiver(FrameReceiver):
                 return None
             counter = res.counter
             assert counter is not None
-            if self._pending and next(iter(self._pending.values()))[0] != counter:
-                self.incomplete_cycles += 1
-                self._pending.clear()
+            if self._pending:
+                first = next(iter(self._pending.values()))
+                ts = res.timestamp
+                if first[0] != counter or (ts and first[2] and abs(ts - first[2])
+                                           > self.max_spread):
+                    self.incomplete_cycles += 1
+                    self._pending.clear()
+            if not self._pending:
+                self.cycle_starts += 1
             self._pending[slot] = (counter, res.values, res.timestamp)
             if len(self._pending) < len(self._slot):
                 return None

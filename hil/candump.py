@@ -29,10 +29,11 @@ from dbc.rawcan import (
     CAN_EFF_MASK,
     CAN_ERR_FLAG,
     CAN_RTR_FLAG,
-    CMSG_SPACE,
+    CMSG_SPACE_DROPS,
     FRAME,
     RCVBUF_BYTES,
     SO_RCVBUFFORCE,
+    kernel_drops,
     kernel_timestamp,
     open_raw_socket,
 )
@@ -55,29 +56,61 @@ def format_line(can_id: int, dlc: int, data: bytes, sec: int, usec: int, iface: 
 
 
 def open_socket(channel: str, rcvbuf: int = RCVBUF_BYTES) -> socket.socket:
-    """Every frame of ``channel``, kernel receive timestamps (dbc.rawcan.open_raw_socket)."""
-    return open_raw_socket(channel, None, rcvbuf)
+    """Every frame of ``channel``, kernel receive timestamps and drop counter
+    (dbc.rawcan.open_raw_socket)."""
+    return open_raw_socket(channel, None, rcvbuf, drops=True)
 
 
-def _one(sock: socket.socket, out: BinaryIO, iface: str, flags: int = 0) -> bool:
-    data, anc, _f, _a = sock.recvmsg(FRAME.size, CMSG_SPACE, flags)
+class Recording:
+    """Counts of one recording: frames written, frames the kernel dropped before the recorder
+    read them (its receive queue was full: the log is incomplete)."""
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.dropped = 0
+
+    def summary(self) -> str:
+        """The recorder's last stderr line, parsed by ``parse_summary``."""
+        return f"hil.candump: {self.frames} frames, {self.dropped} dropped"
+
+
+def parse_summary(text: str) -> tuple[int, int] | None:
+    """(frames, dropped) from the recorder's stderr (its last summary line), else None."""
+    for line in reversed(text.splitlines()):
+        parts = line.split()
+        if len(parts) == 5 and parts[0] == "hil.candump:" and parts[2] == "frames,":
+            try:
+                return int(parts[1]), int(parts[3])
+            except ValueError:
+                return None
+    return None
+
+
+def _one(sock: socket.socket, out: BinaryIO, iface: str, rec: Recording,
+         flags: int = 0) -> None:
+    data, anc, _f, _a = sock.recvmsg(FRAME.size, CMSG_SPACE_DROPS, flags)
     sec, nsec = kernel_timestamp(anc)
+    if len(anc) > 1:  # the drop counter rides along only once it is non-zero
+        dropped = kernel_drops(anc)
+        if dropped is not None:
+            rec.dropped = dropped
     can_id, dlc, payload = FRAME.unpack_from(data)
     out.write(format_line(can_id, dlc, payload, sec, nsec // 1000, iface))
-    return True
+    rec.frames += 1
 
 
-def record(channel: str, path: str, ready_fd: int | None = None, batch: float = 0.02) -> int:
-    """Record until SIGTERM/SIGINT; returns the number of frames written. ``batch``: s between
-    reads (each takes everything queued)."""
+def record(channel: str, path: str, ready_fd: int | None = None, batch: float = 0.02
+           ) -> Recording:
+    """Record until SIGTERM/SIGINT; returns the counts (frames written, dropped by the kernel
+    for a full receive queue). ``batch``: s between reads (each takes everything queued)."""
     sock = open_socket(channel)
+    rec = Recording()
 
     def stop(*_: object) -> None:
         raise _Stop
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    n = 0
     with open(path, "wb", buffering=1 << 20) as out:
         if ready_fd is not None:
             os.write(ready_fd, b"1")
@@ -91,22 +124,20 @@ def record(channel: str, path: str, ready_fd: int | None = None, batch: float = 
                 time.sleep(batch)
                 while True:
                     try:
-                        _one(sock, out, channel, socket.MSG_DONTWAIT)
+                        _one(sock, out, channel, rec, socket.MSG_DONTWAIT)
                     except (BlockingIOError, InterruptedError):
                         break
-                    n += 1
         except _Stop:
             pass
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         while True:  # what is already queued
             try:
-                _one(sock, out, channel, socket.MSG_DONTWAIT)
+                _one(sock, out, channel, rec, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 break
-            n += 1
     sock.close()
-    return n
+    return rec
 
 
 class BusRecorder:
@@ -174,11 +205,11 @@ def main(argv: list[str]) -> int:
         print("usage: python -m hil.candump CHANNEL LOGFILE", file=sys.stderr)
         return 2
     try:
-        n = record(argv[0], argv[1])
+        rec = record(argv[0], argv[1])
     except OSError as exc:
         print(f"hil.candump: {argv[0]}: {exc}", file=sys.stderr)
         return 3
-    print(f"hil.candump: {n} frames", file=sys.stderr)
+    print(rec.summary(), file=sys.stderr)
     return 0
 
 

@@ -53,6 +53,7 @@ import numpy as np
 # The python-can recorder of the rig (any interface, any log format): one class for the soak
 # and the demo (hil/candump.py; stdlib-only at import).
 from hil.candump import BusRecorder as PythonRecorder
+from hil.candump import parse_summary as parse_recorder_summary
 
 EXIT_OK, EXIT_VIOLATION, EXIT_INPUT, EXIT_BUS, EXIT_PROCESS = 0, 1, 2, 3, 4
 SEGMENT_S = 30.0  # s of road per plant segment
@@ -819,6 +820,10 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
         problems.append(f"the daemon sent an answer {value:.1f} ms after "
                         f"its state arrived (>= {al['limit_ms']:g} ms: it could carry a newer "
                         "state's 4-bit sequence)")
+    if rep.get("recorder_dropped"):
+        problems.append(f"the recorder lost {rep['recorder_dropped']} frame(s) (its receive "
+                        "queue was full: it was not scheduled for seconds): the log and its "
+                        "audit are incomplete")
     problems += rep["memory"]["over_limit"]
     problems += rep.get("process_errors", [])
     return {"ok": not problems, "problems": problems, "unanswered_allowed": allow}
@@ -934,6 +939,14 @@ def _run_processes(cfg: SoakConfig, ctrl_channel: str, schedule, log_path: Path,
             recorder.stop()
         elif "recorder" in procs:
             _terminate(procs["recorder"])
+            err_files["recorder"].flush()
+            counts = parse_recorder_summary((workdir / "recorder.err").read_text(
+                errors="replace"))
+            if counts is None:
+                rep["process_errors"].append("the recorder printed no summary: "
+                                             + (workdir / "recorder.err").read_text()[-2000:])
+            else:
+                rep["recorder_frames"], rep["recorder_dropped"] = counts
         for name, path in (("plant", plant_json), ("daemon", daemon_json),
                            ("injector", inj_json)):
             if path.exists():

@@ -188,7 +188,7 @@ class DbcWire:
         self._q_off = np.array([cmd.offsets[j] for j in idx], dtype=float)
         self.fast_quantize = self._verify_fast_quantizer()
         self._state_names = set(dbm.STATE_MESSAGES)
-        self._cur_counter: int | None = None
+        self._cycle_starts = 0
         self._first_t = 0.0
         self._incomplete = 0
 
@@ -264,8 +264,8 @@ class DbcWire:
             events.append(FrameEvent("own_id", res.frame_id, res.detail))
         elif res.name in self._state_names:
             if res.values is not None:
-                if res.counter != self._cur_counter:
-                    self._cur_counter = res.counter
+                if self.rx.cycle_starts != self._cycle_starts:  # this frame opened a cycle
+                    self._cycle_starts = self.rx.cycle_starts
                     self._first_t = self._arrival(msg, t_mono)
             elif status in _STATUS_TO_FAULT:
                 events.append(FrameEvent(_STATUS_TO_FAULT[status], res.frame_id, res.detail))

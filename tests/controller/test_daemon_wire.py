@@ -130,3 +130,35 @@ def test_state_arrival_is_corrected_by_the_first_frames_age():
         evs += w.feed(m, 100.0)
     (ev,) = [e for e in evs if hasattr(e, "meas")]
     assert ev.t_arrival == pytest.approx(100.0 - 0.05, abs=0.005)
+
+
+def test_cycle_fifteen_later_does_not_complete_an_old_partial_cycle():
+    """Frames of seq 3 lost after four of five, then (a stalled reader) the next frames seen
+    are of the cycle 15 later, same counter: no state mixing the two, and the next state's
+    arrival is its own first frame's, not the stale partial cycle's."""
+    import time
+
+    from plant.state import N_STATES
+
+    w = DbcWire()
+    codec = Codec()
+    now = time.time()
+    x_old, x_new = np.zeros(N_STATES), np.zeros(N_STATES)
+    x_old[11:15], x_new[11:15] = 0.5, -0.5  # damper velocities of opposite sign
+    old = codec.encode_state(TruckStateFrame(seq=3, x=x_old, speed=20.0))
+    new = codec.encode_state(TruckStateFrame(seq=18, x=x_new, speed=20.0))
+    nxt = codec.encode_state(TruckStateFrame(seq=19, x=x_new, speed=20.0))
+    for m in old:
+        m.timestamp = now - 0.085
+    for m in new:
+        m.timestamp = now - 0.010
+    for m in nxt:
+        m.timestamp = now - 0.005
+    evs = [e for m in old[:4] + new[4:] for e in w.feed(m, 50.0)]
+    assert not [e for e in evs if isinstance(e, StateEvent)]
+    assert "timeout" in [e.kind for e in evs]  # the dropped partial cycle is reported
+    evs = [e for m in nxt for e in w.feed(m, 50.0)]
+    (ev,) = [e for e in evs if isinstance(e, StateEvent)]
+    assert ev.seq == 19 % 15
+    np.testing.assert_allclose(ev.meas.damper_velocity, -0.5, atol=2e-4)
+    assert ev.t_arrival == pytest.approx(50.0 - 0.005, abs=0.003)

@@ -166,3 +166,28 @@ def test_reset_forgets_history_and_partial_cycle():
     rx.reset()
     assert [s.seq for s in _feed(rx, _state(5))] == [5]  # not REPEATED, not mixed
     assert rx.incomplete_cycles == 0
+
+
+def test_no_mixing_of_cycles_fifteen_apart():
+    """A loss of exactly 15 cycles gives the same counter: the partial frames of the old cycle
+    must not complete with the new cycle's frames (bus timestamps 75 ms apart)."""
+    rx = StateReceiver(CODEC)
+    _feed(rx, _state(2, t=0.0))
+    old, new = _state(3, t=0.005, value=0.02), _state(18, t=0.080, value=-0.02)
+    assert _feed(rx, old[:4]) == []  # the old cycle's last frame is lost
+    got = _feed(rx, new[4:])  # the new cycle's frames of the other four messages are lost
+    assert got == []
+    assert rx.incomplete_cycles == 1
+    got = _feed(rx, _state(19, t=0.085, value=-0.02))
+    assert [s.seq for s in got] == [19 % 15]
+    np.testing.assert_allclose(got[0].x, -0.02, atol=0.004 + 1e-12)
+
+
+def test_cycle_frames_spread_within_max_spread_assemble():
+    """Frames of one cycle up to max_spread apart (a slow bus) still make one state."""
+    msgs = _state(7)
+    for i, m in enumerate(msgs):
+        m.timestamp = 1.0 + i * 0.0012  # 4.8 ms first to last, under one 5 ms cycle
+    assert [s.seq for s in _feed(StateReceiver(CODEC), msgs)] == [7]
+    rx = StateReceiver(CODEC, max_spread=0.004)
+    assert _feed(rx, msgs) == [] and rx.incomplete_cycles == 1

@@ -471,6 +471,9 @@ def short_soak(tmp_path_factory):
 @pytest.mark.slow
 def test_short_soak_log_audit_reproduces_the_soak_counts(short_soak):
     _, rep, log = short_soak
+    # the recorder's own counts: every frame it read is a line of the log
+    assert rep["recorder_frames"] == log.read_bytes().count(b"\n") > 0
+    assert isinstance(rep["recorder_dropped"], int)
     aud = subprocess.run(CLI + ["audit", str(log), "--json"], capture_output=True, text=True,
                          timeout=600)
     got = json.loads(aud.stdout)

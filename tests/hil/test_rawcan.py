@@ -35,6 +35,20 @@ def test_kernel_timestamp_reads_so_timestampns_from_ancillary_data():
     assert kernel_timestamp([(socket.SOL_SOCKET, SO_TIMESTAMPNS, ts[:8])]) == (0, 0)
 
 
+def test_kernel_drops_reads_so_rxq_ovfl_and_the_recorder_summary_round_trips():
+    import socket
+
+    from dbc.rawcan import SO_RXQ_OVFL, SO_TIMESTAMPNS, kernel_drops
+
+    ts = (socket.SOL_SOCKET, SO_TIMESTAMPNS, struct.pack("@ll", 1, 2))
+    assert kernel_drops([ts]) is None  # the kernel sends none while nothing was dropped
+    assert kernel_drops([ts, (socket.SOL_SOCKET, SO_RXQ_OVFL, struct.pack("=I", 37))]) == 37
+    rec = candump.Recording()
+    rec.frames, rec.dropped = 1234, 5
+    assert candump.parse_summary("noise\n" + rec.summary() + "\n") == (1234, 5)
+    assert candump.parse_summary("hil.candump: vcan0: [Errno 19] No such device") is None
+
+
 def test_filter_bytes_are_struct_can_filter_with_exact_masks():
     b = can_filter_bytes([(0x08FF202F, True), (0x123, False)])
     assert len(b) == 16
@@ -121,11 +135,44 @@ def test_lean_recorder_logs_every_frame_readable_by_the_audit(vcan0, tmp_path):
         time.sleep(0.05)
     p.send_signal(signal.SIGTERM)
     assert p.wait(30) == 0
+    assert candump.parse_summary(p.stderr.read().decode()) == (1000, 0)
     msgs = list(can.CanutilsLogReader(str(log)))
     assert len(msgs) == 1000
     assert [m.arbitration_id for m in msgs[:5]] == [_msg(i).arbitration_id for i in range(5)]
     ts = [m.timestamp for m in msgs]
     assert ts == sorted(ts) and ts[-1] - ts[0] < 30
+
+
+def test_recorder_socket_counts_the_frames_the_kernel_dropped(vcan0, tmp_path):
+    """A receive queue too small for a burst: the kernel drops frames and says how many
+    (SO_RXQ_OVFL, stamped on the next frame it queues); the recorder's counts then add up to
+    every frame sent."""
+    import socket
+
+    sock = candump.open_socket(vcan0, rcvbuf=4096)  # the kernel doubles it: about 10 frames
+    tx = RawCanBus(vcan0, receive_ids=[])
+    rec = candump.Recording()
+
+    def drain(out):
+        while True:
+            try:
+                candump._one(sock, out, vcan0, rec, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+
+    try:
+        with open(tmp_path / "small.log", "wb") as out:
+            for _k in range(100):  # 500 frames, not read meanwhile
+                tx.send_many([_msg(i) for i in range(5)])
+            drain(out)
+            tx.send(_msg(0))  # carries the drop count of the burst
+            drain(out)
+    finally:
+        tx.shutdown()
+        sock.close()
+    assert rec.dropped > 0 and rec.frames > 1
+    assert rec.frames + rec.dropped == 501
+    assert (tmp_path / "small.log").read_text().count("\n") == rec.frames
 
 
 def _drain(bus, timeout=0.2):

@@ -78,6 +78,12 @@ def test_verdict_rules():
     r = _rep()
     r["memory"]["over_limit"] = ["plant grew"]
     assert not S.verdict(r)["ok"]
+    r = _rep()
+    r["recorder_frames"], r["recorder_dropped"] = 1000, 0
+    assert S.verdict(r)["ok"]
+    r["recorder_dropped"] = 3
+    (problem,) = S.verdict(r)["problems"]
+    assert "recorder lost 3 frame(s)" in problem
 
 
 def test_soak_cli_rejects_bad_input(tmp_path):
