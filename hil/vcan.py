@@ -48,6 +48,7 @@ RUNNER_ENV = "TRUCK_HIL_VCAN_RUNNER"
 VCANS_ENV = "TRUCK_HIL_VCANS"
 UML_BINARY_ENV = "TRUCK_HIL_UML"
 UML_BINARY_DEFAULT = "/usr/bin/linux.uml"
+SOFTIRQ_PRIORITY = 70  # SCHED_FIFO of the UML guest's ksoftirqd (above the rig's 60 / 50 / 49)
 UML_MODULES_ROOT = Path("/usr/lib/uml/modules")
 UML_PACKAGES = "user-mode-linux kmod iproute2"
 
@@ -245,12 +246,16 @@ def run(
     env: Mapping[str, str] | None = None,
     stdout: BinaryIO | None = None,
     stderr: BinaryIO | None = None,
+    rt_throttle: bool = False,
+    softirq_priority: int = SOFTIRQ_PRIORITY,
 ) -> RunResult:
     """Run ``command`` with the SocketCAN interfaces ``vcans`` present and up.
 
     ``stdout``/``stderr`` are binary streams receiving the command's output (default: this
-    process's). Never raises for runner failures: they give ``returncode`` 125 and a message
-    (also written to ``stderr``).
+    process's). ``rt_throttle``: keep the UML guest's real-time throttling (default off inside
+    UML, see ``_init_script``; a native host's setting is never touched); ``softirq_priority``:
+    SCHED_FIFO priority of the UML guest's ksoftirqd (0: left at SCHED_OTHER). Never raises for
+    runner failures: they give ``returncode`` 125 and a message (also written to ``stderr``).
     """
     out = stdout if stdout is not None else sys.stdout.buffer
     err = stderr if stderr is not None else sys.stderr.buffer
@@ -267,7 +272,8 @@ def run(
     env = dict(os.environ if env is None else env)
     if chosen == "native":
         return _run_native(command, vcans, timeout, cwd, env, out, err)
-    return _run_uml(command, vcans, timeout, mem, cwd, env, out, err)
+    return _run_uml(command, vcans, timeout, mem, cwd, env, out, err, rt_throttle,
+                    softirq_priority)
 
 
 def _fail(err: BinaryIO, mode: str, message: str, wall: float) -> RunResult:
@@ -409,8 +415,29 @@ def _env_script(env: Mapping[str, str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _init_script(d: Path, moddir: Path, vcans: Sequence[str], cwd: str, command: Sequence[str]):
+def _init_script(d: Path, moddir: Path, vcans: Sequence[str], cwd: str, command: Sequence[str],
+                 rt_throttle: bool = False, softirq_priority: int = SOFTIRQ_PRIORITY):
     q = shlex.quote
+    # ksoftirqd delivers the vcan frames whenever softirqs are deferred to it; at SCHED_OTHER
+    # it waits behind every SCHED_FIFO task (plant 60, daemon 50, solver 49), and a frame
+    # stamped on time by the sender reaches the daemon's socket late. Measured in a 60 s
+    # soak (2026-12-13): ksoftirqd/0 ran 1 181 times and waited 1.15 s on the run queue in
+    # all, ~1 ms per run. Above the rig's priorities it delivers at once (a real-time
+    # kernel's softirq / NAPI threads are raised the same way). 0 leaves it alone.
+    softirq = "" if softirq_priority <= 0 else (
+        f'for p in $(pgrep ksoftirqd); do chrt -f -p {int(softirq_priority)} "$p" '
+        '>>"$D/setup.log" 2>&1 \\\n'
+        '    || fail "raising ksoftirqd failed: $(tail -n1 "$D/setup.log")"; done\n')
+    # The guest's real-time throttling (SCHED_FIFO tasks get at most 95 % of each second) cut
+    # in at 42 s of a 90 s soak whose processes used ~45 % of the CPU ("sched: RT throttling
+    # activated" in the guest's dmesg, 2026-12-13): it stalls the plant and the daemon (both
+    # SCHED_FIFO) together. Likely cause, not measured apart: UML's clock runs on while the
+    # host does not run UML, and that time is charged to the guest task that was current.
+    # The guest is one CPU inside a host process: a runaway real-time task can hang only the
+    # guest (the runner's timeout still kills it), so throttling is off unless asked for.
+    throttle = "" if rt_throttle else (
+        'echo -1 > /proc/sys/kernel/sched_rt_runtime_us 2>>"$D/setup.log" \\\n'
+        '    || fail "disabling real-time throttling failed: $(tail -n1 "$D/setup.log")"\n')
     req = " ".join(q(m) for m in REQUIRED_MODULES)
     opt = " ".join(q(m) for m in OPTIONAL_MODULES)
     return f"""#!/bin/bash
@@ -437,7 +464,7 @@ for v in {" ".join(q(v) for v in vcans)}; do
         && ip link set up dev "$v" 2>>"$D/setup.log" \\
         || fail "creating $v failed: $(tail -n1 "$D/setup.log")"
 done
-cat /proc/uptime > "$D/ready"
+{throttle}{softirq}cat /proc/uptime > "$D/ready"
 (
     . "$D/env.sh"
     cd {q(cwd)} || exit 125
@@ -475,6 +502,8 @@ def _run_uml(
     env: dict[str, str],
     out: BinaryIO,
     err: BinaryIO,
+    rt_throttle: bool = False,
+    softirq_priority: int = SOFTIRQ_PRIORITY,
 ) -> RunResult:
     t0 = time.monotonic()
     missing = uml_missing()
@@ -498,7 +527,8 @@ def _run_uml(
         env[VCANS_ENV] = ",".join(vcans)
         (d / "env.sh").write_text(_env_script(env))
         init = d / "init"
-        init.write_text(_init_script(d, moddir, vcans, cwd, command))
+        init.write_text(_init_script(d, moddir, vcans, cwd, command, rt_throttle,
+                                     softirq_priority))
         init.chmod(0o755)
         (d / "umid").mkdir()
         argv = [

@@ -742,6 +742,7 @@ class ControlLoop:
         s["watchdog_faults"] = dict(self.wd.faults)
         s["transitions"] = {f"{a}->{b}": n for (a, b), n in self.wd.transitions.items()}
         s["sched_fifo"] = self.rt.sched_fifo
+        s["affinity"] = list(self.rt.affinity)
         s["executor"] = getattr(self.worker, "kind", None)
         s["deadline_ms"] = self.cfg.timing.deadline * 1e3
         if self.worker is not None:

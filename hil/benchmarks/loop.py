@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="socketcan back end of the daemon's and the source's bus (dbc.bus."
                         "open_bus backend; both: side by side; other interfaces: python-can)")
     p.add_argument("--channel", default=None, help="channel (default: a fresh virtual one)")
+    p.add_argument("--pin", choices=("off", "on", "both"), default="off",
+                   help="on: the loop and its solver on the last CPU (realtime.cpu_affinity, "
+                        "worker_cpu_affinity), the state source on the first (default off)")
 
 
 def _states(n: int, codec) -> list[list[can.Message]]:
@@ -127,13 +130,22 @@ class SocketPairBus(can.BusABC):
         self._sock.close()
 
 
+def pin_cpus() -> tuple[int, int] | None:
+    """(source CPU, daemon CPU) for ``--pin``: the first and the last CPU this process may
+    use, or None with fewer than two."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[0], cpus[-1]) if len(cpus) >= 2 else None
+
+
 def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, times,
-                    ready, go) -> None:  # pragma: no cover - runs in the child
+                    ready, go, cpu: int | None = None) -> None:  # pragma: no cover - child
     """The state source in its own process: n states at 5 ms (absolute schedule from when
     ``go`` is set); times[3k..3k+2] = scheduled, first frame sent, last frame sent
-    (CLOCK_MONOTONIC, the same in every process)."""
+    (CLOCK_MONOTONIC, the same in every process). ``cpu``: pin it there."""
     from dbc.codec import Codec
 
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     if fifo_priority:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
@@ -173,11 +185,13 @@ def _pct(x) -> dict:
 
 def run_case(controller: str, fifo: bool, seconds: float, priority: int, interface: str,
              channel: str | None, speculative: bool = True, executor: str = "process",
-             source: str = "thread", busy_poll: float = 0.0, backend: str = "raw") -> dict:
+             source: str = "thread", busy_poll: float = 0.0, backend: str = "raw",
+             pin: bool = False) -> dict:
     """One case. ``source`` thread: the state source is a thread of this process on
     ``interface`` (virtual: shares the daemon's GIL); process: its own process, connected
     to the daemon by a socket pair (SocketPairBus). ``backend``: socketcan back end of both
-    buses (raw: dbc.rawcan.RawCanBus, python-can: SocketcanBus)."""
+    buses (raw: dbc.rawcan.RawCanBus, python-can: SocketcanBus). ``pin``: source and daemon
+    on CPUs of their own (``pin_cpus``; ignored with one CPU)."""
     from controller.daemon.config import load_config
     from controller.daemon.logs import JsonLog
     from controller.daemon.loop import ControlLoop
@@ -189,10 +203,14 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     from plant.params import load_params
 
     ch = channel or f"bench-loop-{os.getpid()}-{next(_channels)}"
+    cpus = pin_cpus() if pin else None
+    rt: dict = {"sched_fifo": fifo, "priority": priority, "busy_poll": busy_poll}
+    if cpus is not None:
+        rt.update(cpu_affinity=[cpus[1]], worker_cpu_affinity=[cpus[1]])
     cfg = load_config(None, {
         "bus": {"interface": interface, "channel": ch, "backend": backend},
         "controller": {"name": controller, "executor": executor},
-        "realtime": {"sched_fifo": fifo, "priority": priority, "busy_poll": busy_poll},
+        "realtime": rt,
         "timing": {"speculative_request": speculative},
         "observability": {"metrics_port": 0, "systemd_notify": False},
     })
@@ -206,7 +224,8 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
         times = ctx.Array("d", 3 * n, lock=False)
         ready, go = ctx.Event(), ctx.Event()
         proc = ctx.Process(target=_source_process, daemon=True, args=(
-            b, n, min(priority + 1, 99) if fifo else None, times, ready, go))
+            b, n, min(priority + 1, 99) if fifo else None, times, ready, go,
+            None if cpus is None else cpus[0]))
         proc.start()
         b.close()
         ready.wait(60)
@@ -230,6 +249,9 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     th = threading.Thread(target=lambda: summary.update(loop.run()), daemon=True)
     th.start()
     src_fifo = False
+    own_cpus = os.sched_getaffinity(0)
+    if cpus is not None and proc is None:
+        os.sched_setaffinity(0, {cpus[0]})  # this thread is the source
     if fifo and proc is None:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority + 1, 99)))
@@ -259,6 +281,8 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     finally:
         if src_fifo:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if cpus is not None and proc is None:
+            os.sched_setaffinity(0, own_cpus)
         loop.request_stop("bench")
         th.join(10)
         if proc is None:
@@ -286,6 +310,8 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
         "backend": ("socketpair" if source == "process" else
                     backend if interface == "socketcan" else "python-can"),
         "busy_poll_ms": busy_poll * 1e3,
+        "pinned": None if cpus is None else {"source_cpu": cpus[0], "daemon_cpu": cpus[1]},
+        "affinity": summary.get("affinity"),
         "sched_fifo": bool(summary.get("sched_fifo")), "cycles": len(recs), "states_sent": n,
         "latency": _pct(lat), "period": _pct(period), "solve": _pct(arr[:, 2]),
         # cycles that asked the solver and got its answer in time (degraded cycles answer
@@ -328,6 +354,7 @@ def run(args: argparse.Namespace) -> dict:
     src_arg = getattr(args, "source", "thread")
     sources = ("thread", "process") if src_arg == "both" else (src_arg,)
     polls = [float(v) for v in str(getattr(args, "busy_poll", "0")).split(",") if v.strip()]
+    pins = {"both": (False, True), "on": (True,), "off": (False,)}[getattr(args, "pin", "off")]
     be_arg = getattr(args, "backend", "both")
     backends = (("raw", "python-can") if be_arg == "both" else (be_arg,)) \
         if args.interface == "socketcan" else ("python-can",)
@@ -339,17 +366,17 @@ def run(args: argparse.Namespace) -> dict:
                     if ex == "inline" and name not in INLINE_CONTROLLERS:
                         continue
                     for srck in sources:
-                        for bp in polls:
+                        for bp, pn in itertools.product(polls, pins):
                             for be in (backends if srck == "thread" else backends[:1]):
                                 cases.append(run_case(name, fifo, args.seconds, args.priority,
                                                       args.interface, args.channel, spec, ex,
-                                                      srck, bp, be))
+                                                      srck, bp, be, pn))
     report = {"seconds": args.seconds, "interface": args.interface, "cases": cases,
               "machine": f"{os.cpu_count()} CPUs, {os.uname().sysname} {os.uname().release}",
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     def key(c):
         return (c["sched_fifo_requested"], c["speculative"], c["source"], c["busy_poll_ms"],
-                c["backend"])
+                c["backend"], bool(c.get("pinned")))
 
     base = {key(c): c for c in cases if c["controller"] == "passive"}
     for c in cases:
@@ -370,7 +397,9 @@ def format_report(r: dict) -> str:
         fifo += "+s" if c.get("speculative", True) else ""
         lines.append(f"{c['controller']:<10} {fifo:<5} executor {c.get('executor', '?')}, "
                      f"source {c.get('source', 'thread')}, busy poll "
-                     f"{c.get('busy_poll_ms', 0):g} ms, bus back end {c.get('backend', '?')}")
+                     f"{c.get('busy_poll_ms', 0):g} ms, bus back end {c.get('backend', '?')}"
+                     + (f", pinned: source CPU {c['pinned']['source_cpu']}, daemon CPU "
+                        f"{c['pinned']['daemon_cpu']}" if c.get("pinned") else ""))
         for what in ("latency", "latency_solved", "receive", "source_burst", "pickup",
                      "pickup_read", "decode", "cycle", "cycle_pre", "roundtrip", "cycle_post",
                      "period", "solve", "solve_cpu", "ipc_overhead", "source_late"):

@@ -43,6 +43,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="auto: native when the host kernel has SocketCAN, else User-Mode Linux",
     )
     p.add_argument("--mem", default="2G", help="UML guest memory (default 2G; sparse, on /dev/shm)")
+    p.add_argument(
+        "--rt-throttle",
+        action="store_true",
+        help="keep the UML guest's real-time throttling (default: off inside UML, where it "
+        "stalled the SCHED_FIFO plant and daemon; a native host's setting is never changed)",
+    )
+    p.add_argument(
+        "--softirq-priority",
+        type=int,
+        default=vcan.SOFTIRQ_PRIORITY,
+        help=f"SCHED_FIFO priority of ksoftirqd inside UML, which delivers the vcan frames "
+        f"(default {vcan.SOFTIRQ_PRIORITY}, above the rig's real-time tasks; 0: leave it at "
+        "SCHED_OTHER)",
+    )
     p.add_argument("--verbose", "-v", action="store_true", help="print mode and boot time")
     p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND [ARGS...]")
     p.set_defaults(func=_main)
@@ -60,9 +74,14 @@ def _main(args: argparse.Namespace) -> int:
         print(f"truck-hil vcan-run: --timeout must be positive, got {args.timeout}",
               file=sys.stderr)
         return vcan.EXIT_RUNNER_ERROR
+    if not 0 <= args.softirq_priority <= 99:
+        print(f"truck-hil vcan-run: --softirq-priority must be 0-99, got {args.softirq_priority}",
+              file=sys.stderr)
+        return vcan.EXIT_RUNNER_ERROR
     vcans = [v.strip() for v in args.vcans.split(",") if v.strip()]
     sys.stdout.flush()
-    result = vcan.run(command, vcans, timeout=args.timeout, mode=args.mode, mem=args.mem)
+    result = vcan.run(command, vcans, timeout=args.timeout, mode=args.mode, mem=args.mem,
+                       rt_throttle=args.rt_throttle, softirq_priority=args.softirq_priority)
     if args.verbose:
         boot = f", boot {result.boot_s:.2f} s" if result.boot_s is not None else ""
         print(

@@ -55,3 +55,29 @@ def test_bench_loop_source_in_its_own_process_and_thread_executor():
     # receive = source burst + pickup, state by state: the medians add up within noise
     assert case["pickup"]["p50_ms"] <= case["receive"]["p50_ms"] + 1e-9
     assert case["stale_skipped"] >= 0
+
+
+def test_bench_loop_pin_puts_the_loop_and_the_source_on_cpus_of_their_own():
+    """--pin both: the same case unpinned and pinned; pinned, the loop thread reports the
+    last CPU as its affinity and the source (its own process) ran on the first."""
+    import os
+
+    import pytest
+
+    cpus = bench.pin_cpus()
+    if cpus is None:
+        pytest.skip(f"--pin needs two CPUs, this one may use {sorted(os.sched_getaffinity(0))}")
+    args = argparse.Namespace(seconds=0.3, controllers="passive", fifo="off", priority=50,
+                              interface="virtual", channel=None, speculative="on",
+                              executor="inline", source="process", busy_poll="0", pin="both")
+    free, pinned = bench.run(args)["cases"]
+    assert free["pinned"] is None and len(free["affinity"]) == len(os.sched_getaffinity(0))
+    assert pinned["pinned"] == {"source_cpu": cpus[0], "daemon_cpu": cpus[1]}
+    assert pinned["affinity"] == [cpus[1]]
+    assert pinned["cycles"] >= 40
+    # a thread source is this thread, pinned for the run: its CPUs are given back after it
+    before = os.sched_getaffinity(0)
+    args.source, args.pin = "thread", "on"
+    (case,) = bench.run(args)["cases"]
+    assert case["pinned"] and case["cycles"] >= 40
+    assert os.sched_getaffinity(0) == before

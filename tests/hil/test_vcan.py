@@ -177,6 +177,28 @@ def test_runner_setup_failure_is_reported(runner_available):
     assert b"UML setup failed: creating lo failed" in err.getvalue()
 
 
+def test_uml_guest_scheduling_for_the_rig_unless_asked(runner_available):
+    """Inside UML (hil/vcan.py ``_init_script``): the guest's real-time throttling is off
+    (``--rt-throttle`` keeps it) and ksoftirqd, which delivers vcan frames, runs SCHED_FIFO
+    70 above the rig (``--softirq-priority 0`` leaves it at SCHED_OTHER)."""
+    if runner.choose_mode() != "uml":
+        pytest.skip("the guest's scheduling is set only in UML mode")
+    script = ("cat /proc/sys/kernel/sched_rt_runtime_us; "
+              "for p in $(pgrep ksoftirqd); do chrt -p $p; done")
+    for extra, throttle, policy in (
+            ([], "-1", ("SCHED_FIFO", "priority: 70")),
+            (["--rt-throttle", "--softirq-priority", "0"], "950000", ("SCHED_OTHER", ": 0"))):
+        res = subprocess.run([str(TRUCK_HIL), "vcan-run", "--vcans", "", *extra, "--", "bash",
+                              "-c", script], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        lines = res.stdout.strip().splitlines()
+        assert lines[0] == throttle, (extra, res.stdout)
+        assert len(lines) >= 3 and all(p in res.stdout for p in policy), (extra, res.stdout)
+    res = subprocess.run([str(TRUCK_HIL), "vcan-run", "--softirq-priority", "100", "--", "true"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 125 and "--softirq-priority must be 0-99, got 100" in res.stderr
+
+
 def test_missing_uml_binary_says_what_to_install(monkeypatch, tmp_path):
     monkeypatch.setenv(runner.UML_BINARY_ENV, str(tmp_path / "linux.uml"))
     err = io.BytesIO()
