@@ -184,10 +184,11 @@ def test_no_mixing_of_cycles_fifteen_apart():
 
 
 def test_cycle_frames_spread_within_max_spread_assemble():
-    """Frames of one cycle up to max_spread apart (a slow bus) still make one state."""
+    """Frames of one cycle up to max_spread apart (a slow bus, single sends inside UML) still
+    make one state."""
     msgs = _state(7)
     for i, m in enumerate(msgs):
-        m.timestamp = 1.0 + i * 0.0012  # 4.8 ms first to last, under one 5 ms cycle
+        m.timestamp = 1.0 + i * 0.0035  # 14 ms first to last (UML: up to 9.8 ms seen)
     assert [s.seq for s in _feed(StateReceiver(CODEC), msgs)] == [7]
-    rx = StateReceiver(CODEC, max_spread=0.004)
+    rx = StateReceiver(CODEC, max_spread=0.012)
     assert _feed(rx, msgs) == [] and rx.incomplete_cycles == 1
