@@ -56,6 +56,7 @@ from hil.candump import BusRecorder as PythonRecorder
 from hil.candump import parse_summary as parse_recorder_summary
 
 EXIT_OK, EXIT_VIOLATION, EXIT_INPUT, EXIT_BUS, EXIT_PROCESS = 0, 1, 2, 3, 4
+FAULTS_RT_PRIORITY = 55  # --rt: the fault proxy is the wire: above the daemon (50), below the plant
 SEGMENT_S = 30.0  # s of road per plant segment
 FADE_OUT_S = 0.5  # s raised-cosine fade-out at the end of each segment
 N_ROADS = 3  # distinct random-road segments, cycled
@@ -872,7 +873,8 @@ def _run_processes(cfg: SoakConfig, ctrl_channel: str, schedule, log_path: Path,
             spawn("faults", cli + ["faults", "--interface", cfg.interface, "--plant-side",
                                    cfg.channel, "--controller-side", ctrl_channel,
                                    "--schedule", str(sched_file), "--stats-json",
-                                   str(inj_json)])
+                                   str(inj_json)]
+                  + (["--rt-priority", str(FAULTS_RT_PRIORITY)] if cfg.rt else []))
         if not _wait_for_frame(cfg.interface, cfg.channel, dbm.ID_CONTROLLER_STATUS, 180.0,
                                daemon):
             rep["process_errors"].append("the daemon did not come up (no ControllerStatus "

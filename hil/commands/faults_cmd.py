@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -51,6 +52,18 @@ def _main(args: argparse.Namespace) -> int:
     except (FaultConfigError, ValueError) as exc:
         print(f"truck-hil faults: {exc}", file=sys.stderr)
         return 2
+    if not 0 <= args.rt_priority <= 99:
+        print(f"truck-hil faults: --rt-priority must be 0-99, got {args.rt_priority}",
+              file=sys.stderr)
+        return 2
+    fifo = False
+    if args.rt_priority:  # before the proxy's threads start: they inherit it
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+            fifo = True
+        except (OSError, AttributeError) as exc:
+            print(f"truck-hil faults: SCHED_FIFO {args.rt_priority} not permitted ({exc}); "
+                  "running at normal priority", file=sys.stderr)
     try:
         a = open_bus(args.interface, args.plant_side)
         b = open_bus(args.interface, args.controller_side)
@@ -66,6 +79,7 @@ def _main(args: argparse.Namespace) -> int:
           flush=True)
     stop.wait(args.duration)
     stats = inj.stop()
+    stats["sched_fifo"] = fifo
     a.shutdown()
     b.shutdown()
     text = json.dumps(stats, indent=2)
@@ -88,4 +102,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="random seed (default: schedule's)")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     p.add_argument("--stats-json", help="also write the counters to this file")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="SCHED_FIFO priority of the proxy's threads, 1-99 (0: normal; skipped "
+                        "with a warning where not permitted). A proxy at normal priority "
+                        "delayed frames by tens of ms inside UML, which the 4-bit state "
+                        "sequence cannot absorb: put it above the daemon")
     p.set_defaults(func=_main)

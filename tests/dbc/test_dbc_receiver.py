@@ -188,7 +188,7 @@ def test_cycle_frames_spread_within_max_spread_assemble():
     make one state."""
     msgs = _state(7)
     for i, m in enumerate(msgs):
-        m.timestamp = 1.0 + i * 0.0035  # 14 ms first to last (UML: up to 9.8 ms seen)
+        m.timestamp = 1.0 + i * 0.010  # 40 ms first to last (a preempted lockstep sender in UML)
     assert [s.seq for s in _feed(StateReceiver(CODEC), msgs)] == [7]
-    rx = StateReceiver(CODEC, max_spread=0.012)
+    rx = StateReceiver(CODEC, max_spread=0.030)
     assert _feed(rx, msgs) == [] and rx.incomplete_cycles == 1

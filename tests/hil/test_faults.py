@@ -204,6 +204,22 @@ def test_faults_cli_rejects_a_bad_schedule(tmp_path):
     assert r.returncode == 2 and "unknown frame 'Nope'" in r.stderr
 
 
+def test_faults_cli_rt_priority_checked_and_reported(tmp_path):
+    import os
+
+    r = subprocess.run([sys.executable, "-m", "hil", "faults", "--interface", "virtual",
+                        "--rt-priority", "100", "--duration", "0.2"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--rt-priority must be 0-99, got 100" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "hil", "faults", "--interface", "virtual",
+                        "--plant-side", "pa", "--controller-side", "pb", "--rt-priority", "20",
+                        "--duration", "0.3"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    # SCHED_FIFO where permitted (root), else a warning and normal priority: never a failure
+    assert json.loads(r.stdout)["sched_fifo"] is (os.geteuid() == 0), r.stderr
+    assert (os.geteuid() == 0) != ("not permitted" in r.stderr)
+
+
 def test_faults_cli_runs_and_reports(tmp_path):
     out = tmp_path / "s.json"
     r = subprocess.run([sys.executable, "-m", "hil", "faults", "--interface", "virtual",

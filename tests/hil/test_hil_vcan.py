@@ -104,7 +104,8 @@ class Rig:
         sched.write_text(yaml.safe_dump(schedule))
         p = self._spawn(CLI + ["faults", "--interface", "socketcan", "--plant-side", self.ch,
                                "--controller-side", controller_channel, "--schedule",
-                               str(sched), "--stats-json", str(self.tmp / "faults.json")],
+                               str(sched), "--stats-json", str(self.tmp / "faults.json"),
+                               "--rt-priority", "55"],
                         "faults", stdout=subprocess.DEVNULL)
         assert _wait_for_frame("socketcan", self.ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
             f"proxy not forwarding: {(self.tmp / 'faults.err').read_text()[-3000:]}"
@@ -347,6 +348,7 @@ def test_watchdogs_through_the_fault_injector(rig, vcan1):
     assert set(aud.summary["fallbacks"]) & {"bad_input", "stale_input", "recovering"}
     inj = json.loads((rig.tmp / "faults.json").read_text())
     assert all(f["applied"] > 0 for f in inj["faults"]), inj
+    assert inj["sched_fifo"] is (os.geteuid() == 0), inj  # the wire above the daemon
 
 
 def test_stopped_state_stream_gives_failsafe_frames_at_the_daemon_cadence(rig):
