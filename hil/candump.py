@@ -22,6 +22,7 @@ import signal
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from typing import BinaryIO
 
 from dbc.rawcan import (
@@ -61,13 +62,13 @@ def open_socket(channel: str, rcvbuf: int = RCVBUF_BYTES) -> socket.socket:
     return open_raw_socket(channel, None, rcvbuf, drops=True)
 
 
+@dataclass
 class Recording:
     """Counts of one recording: frames written, frames the kernel dropped before the recorder
     read them (its receive queue was full: the log is incomplete)."""
 
-    def __init__(self) -> None:
-        self.frames = 0
-        self.dropped = 0
+    frames: int = 0
+    dropped: int = 0
 
     def summary(self) -> str:
         """The recorder's last stderr line, parsed by ``parse_summary``."""

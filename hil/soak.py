@@ -941,7 +941,6 @@ def _run_processes(cfg: SoakConfig, ctrl_channel: str, schedule, log_path: Path,
             recorder.stop()
         elif "recorder" in procs:
             _terminate(procs["recorder"])
-            err_files["recorder"].flush()
             counts = parse_recorder_summary((workdir / "recorder.err").read_text(
                 errors="replace"))
             if counts is None:

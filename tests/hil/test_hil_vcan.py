@@ -160,8 +160,9 @@ class Rig:
 # strict: an XPASS shows when the daemon fits. On a host with SocketCAN they must pass.
 uml_daemon_lag = pytest.mark.xfail(
     os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml", strict=False,
-    reason="UML: the controller daemon's loop does not keep 200 Hz on UML's one CPU beside the "
-           "plant (docs/soak.md, measured 2026-12-12); the check runs and reports")
+    reason="UML: the rig's processes share one guest CPU on a shared host and stall now and "
+           "then (docs/soak.md: the daemon loop, 2026-12-12; the fault proxy's delay, "
+           "2026-12-13); the check runs and reports")
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
