@@ -41,9 +41,19 @@ at once with a passive fallback only while it is younger than 13 periods), so an
 states before it does not matter. Not applied (and flagged): no such state (unmatched), a
 second state of the sequence in that window after the last answered one (a burst: ambiguous),
 an answer to an older state than the last answer (out of order: the controller answers in
-order, so one of the two aliased), a second answer to a state (duplicate). A controller that
-breaks its age guarantee by a whole multiple of 15 periods cannot be caught online; the log
-audit (hil.audit) catches it from the order of the answers that follow.
+order, so one of the two aliased), a second answer to a state (duplicate).
+
+An answer older than 15 periods where the node sees it (a controller that breaks its age
+guarantee, or a gateway or fault proxy upstream that delays the frames) matches the newest state
+of its sequence, which is the wrong one, and nothing online tells at that moment. The answers
+that follow show it: the controller answers in order, so an in-order answer to a state *below*
+the recent chain means that the chain's tail above it was attributed too new. That tail (up to
+``REALIAS_CHAIN`` answers back, none already pruned) is then re-attributed after the fact as
+ambiguous, as the log audit (hil.audit.resolve_answers) does with hindsight: its checks are
+withdrawn (its true state is unknown), unapplied answers are taken back from the damper, and the
+new answer continues the chain. Answers that were already applied stay recorded as applied
+(``realiased_applied``). An alias that never inverts the order (a delay held above 15 periods)
+cannot be seen from the 4-bit sequence at all.
 
 Audit (per received command frame): the state it answers (sequence, send time), latency from
 the state's send time to the command's bus timestamp, passivity margin
@@ -68,6 +78,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -98,6 +109,8 @@ HOW = ("on_time", "late", "hold", "failsafe", "startup", "requested")
 # The only frames the damper ECU acts on: the kernel filter of its socket on SocketCAN
 # (dbc.rawcan), so the node is not woken for the states it sends itself or for status frames.
 PLANT_RECEIVE_IDS = ((dbm.ID_COMMAND, True),)
+# In-order answers kept for the after-the-fact re-attribution of an aliased tail (320 ms).
+REALIAS_CHAIN = 64
 
 
 class NodeConfigError(ValueError):
@@ -168,7 +181,11 @@ class CommandRecord:
     forces: np.ndarray | None = None  # (4,) N as decoded
     v_state: np.ndarray | None = None  # (4,) m/s, damper velocity of the state as sent
     duplicate: bool = False  # a second answer to the same state (ignored)
-    ambiguous: bool = False  # two states of its sequence fit (a burst): not applied
+    ambiguous: bool = False  # two states of its sequence fit (a burst): not applied; or an
+    # alias shown by the order of the answers after it (``realiased``)
+    realiased: bool = False  # re-attributed after the fact: first matched to ``matched_n``,
+    # which the next in-order answers showed to be too new (module docstring)
+    matched_n: int | None = None  # the state it was first matched to (realiased only)
     out_of_order: bool = False  # answers an older state than the last answer did: not applied
     applied: str = ""  # "", "on_time", "late" (how it reached the damper)
     t_applied: float | None = None  # s simulated, actuation instant it was applied at
@@ -185,6 +202,12 @@ class NodeResult:
     applied_how: list[str]  # per actuation instant n: one of HOW
     damper_modes: list[str]  # per actuation instant: DamperMode name
     summary: dict[str, Any] = field(default_factory=dict)
+
+
+def _state_of(rec: CommandRecord) -> int:
+    """The matched state of an answer in the in-order chain (always set there)."""
+    assert rec.state_n is not None
+    return rec.state_n
 
 
 class Ring:
@@ -264,6 +287,12 @@ class PlantNode:
         self._sent: dict[int, tuple[float, float, np.ndarray]] = {}
         self._keep_sent = max(4 * SEQ_MODULUS, int(cfg.max_lag / cfg.period) + SEQ_MODULUS)
         self._last_answered = -1  # state n of the last answer (the in-order chain)
+        # the newest REALIAS_CHAIN in-order answers (state_n increasing) and the state of the
+        # last answer dropped from it (-1: none yet): the floor a re-attribution must stay above
+        self._chain: deque[CommandRecord] = deque()
+        self._chain_floor = -1
+        self.realiased = 0  # answers re-attributed after the fact (ambiguous)
+        self.realiased_applied = 0  # of those, already applied at the damper
         self._t_sent: list[float] = []
         self._answers: dict[int, CommandRecord] = {}  # state n -> its (first) answer
         self.records: list[CommandRecord] = []
@@ -336,10 +365,10 @@ class PlantNode:
             rec.ambiguous = True
             return
         _t0, t_state, v = sent
-        if n < self._last_answered and n not in self._answers:
+        if n < self._last_answered and n not in self._answers and not self._realias(n):
             # the controller answers in order: an answer to an older state than the last one
-            # means one of them carried an aliased sequence (a controller that broke its age
-            # guarantee); this one is not applied
+            # means one of them carried an aliased sequence; when the chain's tail cannot be
+            # the alias (_realias), this one is: not applied
             rec.out_of_order = True
             return
         rec.state_n, rec.latency, rec.v_state = n, rec.t_bus - t_state, v
@@ -351,6 +380,44 @@ class PlantNode:
         self._last_answered = n
         self._newest_answer = max(self._newest_answer, n)
         self._failsafe_requested = False
+        chain = self._chain
+        chain.append(rec)
+        if len(chain) > REALIAS_CHAIN:
+            self._chain_floor = _state_of(chain.popleft())
+
+    def _realias(self, n: int) -> bool:
+        """An in-order answer to state ``n`` below the chain's newest: re-attribute the tail
+        above n as aliased answers if that restores the order (module docstring) and return
+        True; False (n is the odd one out) if the tail cannot be the alias: n not above the
+        answer before the tail, or a tail answer whose older aliases (15, 30, 45 states back)
+        all fall outside (that answer, n)."""
+        chain = self._chain
+        j = len(chain)
+        while j and _state_of(chain[j - 1]) > n:
+            j -= 1
+        before = _state_of(chain[j - 1]) if j else self._chain_floor
+        if n <= before or j == len(chain):
+            return False
+        tail = list(chain)[j:]
+        for r in tail:
+            sn = _state_of(r)
+            if not any(before < sn - k * SEQ_MODULUS < n for k in (1, 2, 3)):
+                return False
+        for r in tail:
+            sn = _state_of(r)
+            if self._answers.get(sn) is r:
+                del self._answers[sn]
+            r.matched_n, r.state_n = sn, None
+            r.latency = r.margin = None
+            r.v_state = None
+            r.ambiguous = r.realiased = True
+            self.realiased += 1
+            self.realiased_applied += bool(r.applied)
+        for _ in tail:
+            chain.pop()
+        self._last_answered = before
+        self._newest_answer = max(before, max(self._answers, default=-1))
+        return True
 
     def _within(self, t_bus: float, n: int, sent: tuple[float, float, np.ndarray]) -> bool:
         """Whether a command at bus time ``t_bus`` may answer state ``n``: realtime, sent not
@@ -592,6 +659,9 @@ class PlantNode:
         self.records = [r for r in self.records if r.state_n is not None and
                         r.state_n >= keep_from]
         self._answers = {n: r for n, r in self._answers.items() if n >= keep_from}
+        chain = self._chain
+        while chain and _state_of(chain[0]) < keep_from:  # handed on: final now
+            self._chain_floor = _state_of(chain.popleft())
         self._how.clear()
         self._modes.clear()
         self._t_sent.clear()
@@ -658,6 +728,8 @@ class PlantNode:
             "tx_errors": self.tx_errors,
             "other_frames": self.other_frames,
             "lockstep_wait_s": self.waits,
+            "realiased_commands": self.realiased,
+            "realiased_applied": self.realiased_applied,
             "audit": summarize_records(recs, n_states=self._n_next,
                                        tolerance=0.5 * self.force_resolution + 1e-6),
         }

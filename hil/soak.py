@@ -11,7 +11,10 @@
   UML's one CPU) when the log is a candump ``.log`` on socketcan, else a python-can Logger
   (any python-can format, chosen by the suffix);
 - optionally the fault injector (hil/faults.py) between plant side and controller side;
-- a memory sampler (VmRSS of the plant, the daemon and its solver process every few seconds).
+- a memory sampler (VmRSS of the plant, the daemon and its solver process every few seconds);
+- optionally (``kill_solver_every``) a killer that SIGKILLs the daemon's solver process at a
+  fixed interval after the warm-up: the daemon must restart it (``worker_restarts``) while it
+  answers every cycle with the passive fallback, and MPC must resume.
 
 The road: ISO 8608 class-B random road at 70 km/h in segments of ``segment`` s (a few seeds,
 cycled), each starting and ending flat (raised-cosine fade in and out), so the road height is
@@ -24,7 +27,9 @@ received and applied, the daemon's exit summary (deadline misses, fallbacks by r
 faults), lost/invalid frames by cause, memory over time, the injector's counters and the
 verdict. The soak fails (exit 1) when any command was non-passive (bus log or applied at the
 damper), any cycle was left without a command (beyond the cycles the injector broke on purpose),
-or a process's memory grew by more than ``memory_limit_mb`` after the warm-up.
+or a process's memory grew by more than ``memory_limit_mb`` after the warm-up; with the killer
+also when the daemon restarted its solver fewer times than it was killed, or when a kill found
+no solver running (the previous restart had not finished within the interval).
 """
 
 from __future__ import annotations
@@ -255,7 +260,7 @@ class _Agg:
 
 
 def _make_soak_plant_class():
-    from hil.plant_node import PlantNode
+    from hil.plant_node import REALIAS_CHAIN, PlantNode
 
     class SoakPlant(PlantNode):
         """PlantNode run segment after segment (state, sequence and wall clock carried over).
@@ -301,7 +306,9 @@ def _make_soak_plant_class():
             t_wall0 = time.time()
             c_wall0 = time.process_time()
             stopped = False
-            keep = max(cfg.max_age_cycles, delay + 2)
+            # records of the last REALIAS_CHAIN states stay: an aliased tail can still be
+            # re-attributed (PlantNode._realias) before they go into the running audit
+            keep = max(cfg.max_age_cycles, delay + 2, REALIAS_CHAIN)
             switch = array("d")  # s of wall between the last instant of a segment and the next
             t_last = [0.0]
             while n0 < n_total and not self.stop.is_set():
@@ -348,6 +355,8 @@ def _make_soak_plant_class():
                 "clock_slips": self.clock_slips, "clock_slip_s": self.slip_s,
                 "slip_after_s": cfg.slip_after, "min_state_gap_s": cfg.min_state_gap,
                 "answer_wait_s": cfg.answer_wait,
+                "realiased_commands": self.realiased,
+                "realiased_applied": self.realiased_applied,
                 "state_send_lateness_ms": percentiles_ms(self.send_lateness.values()),
                 "busy_cpu_ms": percentiles_ms(self.busy_cpu.values()),
                 "segment_switch_ms": percentiles_ms(np.frombuffer(switch, dtype=float)
@@ -442,6 +451,70 @@ def children(pid: int) -> list[int]:
         return []
 
 
+def is_spawned_worker(pid: int) -> bool:
+    """Whether the process was started by multiprocessing's spawn (the daemon's solver,
+    controller.daemon.worker.SolverWorker); False for a zombie (no command line) or a gone one."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read()
+    except OSError:
+        return False
+    return b"spawn_main" in cmd and b"--multiprocessing-fork" in cmd
+
+
+def solver_pid(daemon_pid: int) -> int | None:
+    """The daemon's solver process (its spawned child), None if none is running."""
+    return next((c for c in children(daemon_pid) if is_spawned_worker(c)), None)
+
+
+class SolverKiller:
+    """SIGKILLs the daemon's solver process every ``every`` s from ``start`` on (the soak's
+    solver-restart check): ``poll`` is called from the soak's wait loop."""
+
+    def __init__(self, daemon_pid: int, every: float, start: float) -> None:
+        self.daemon_pid, self.every = daemon_pid, every
+        self.t0 = time.monotonic()
+        self.next = self.t0 + start + every
+        # t_s (since the plant's start), wall (time.time(), the bus log's clock), pid (None:
+        # no solver was running)
+        self.kills: list[dict[str, Any]] = []
+
+    def poll(self) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next += self.every
+        pid = solver_pid(self.daemon_pid)
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pid = None
+        self.kills.append({"t_s": round(now - self.t0, 3), "wall": time.time(), "pid": pid})
+
+    def report(self) -> dict[str, Any]:
+        done = [k for k in self.kills if k["pid"] is not None]
+        return {"every_s": self.every, "kills": len(done),
+                "no_solver_running": len(self.kills) - len(done), "at": self.kills}
+
+
+def solver_recovery(records: list, kills: list[dict[str, Any]]) -> None:
+    """Per kill (in place): ``resumed_after_s``, bus s from the kill to the first ACTIVE command
+    after it before the next kill (None: MPC did not resume in that window), and
+    ``solver_failure_fallbacks``, the FALLBACK_SOLVER_FAILURE commands in that window.
+    ``records``: the log audit's, in bus-time order; ``kills``: SolverKiller.kills."""
+    t = np.array([r.t_bus for r in records if r.mode], dtype=float)
+    modes = [r.mode for r in records if r.mode]
+    for i, k in enumerate(kills):
+        t_next = kills[i + 1]["wall"] if i + 1 < len(kills) else math.inf
+        lo, hi = np.searchsorted(t, [k["wall"], t_next])
+        window = modes[lo:hi]
+        active = next((j for j, m in enumerate(window) if m == "ACTIVE"), None)
+        k["resumed_after_s"] = (None if active is None
+                                else round(float(t[lo + active] - k["wall"]), 3))
+        k["solver_failure_fallbacks"] = window.count("FALLBACK_SOLVER_FAILURE")
+
+
 class MemorySampler:
     """Samples VmRSS of named processes (and their children) every ``interval`` s."""
 
@@ -454,6 +527,7 @@ class MemorySampler:
         self.t_cpu0: dict[str, float] = {}  # process -> monotonic s of that first sample
         self._stop = threading.Event()
         self._t0 = time.monotonic()
+        self._labels: dict[int, str] = {}  # child pid -> its series name (stable across restarts)
         self.thread = threading.Thread(target=self._run, name="memory", daemon=True)
 
     def add(self, name: str, pid: int) -> None:
@@ -464,10 +538,25 @@ class MemorySampler:
         for name, pid in list(self.pids.items()):
             row[name] = rss_kb(pid)
             self._cpu(name, cpu_s(pid))
-            for i, c in enumerate(children(pid)):
-                row[f"{name}.child{i}"] = rss_kb(c)
-                self._cpu(f"{name}.child{i}", cpu_s(c))
+            for c in children(pid):
+                label = self._labels.get(c) or self._label(name, c)
+                row[label] = rss_kb(c)
+                self._cpu(label, cpu_s(c))
         self.samples.append(row)
+
+    def _label(self, parent: str, pid: int) -> str:
+        """Series name of a new child: ``parent.solver`` for the solver process, then
+        ``parent.solver.2``, ``.3`` ... for the ones a restart started; ``parent.childN`` for
+        any other child (e.g. multiprocessing's resource tracker). Each is its own series with
+        its own warm-up (memory_report), so a fresh solver is not read as growth."""
+        taken = [v for v in self._labels.values() if v.startswith(parent + ".")]
+        if is_spawned_worker(pid):
+            k = sum(v.startswith(f"{parent}.solver") for v in taken)
+            label = f"{parent}.solver" + (f".{k + 1}" if k else "")
+        else:
+            label = f"{parent}.child{sum('.child' in v for v in taken)}"
+        self._labels[pid] = label
+        return label
 
     def _cpu(self, name: str, cpu: float | None) -> None:
         if cpu is None:
@@ -508,8 +597,9 @@ class MemorySampler:
 
 def memory_report(samples: list[dict[str, Any]], warmup: float, limit_mb: float
                   ) -> dict[str, Any]:
-    """Per process: RSS at the end of the warm-up, max after it, growth (MB); over = growth >
-    limit."""
+    """Per process: RSS at the end of its warm-up (``warmup`` s from its first sample: a
+    solver process started by a restart mid-run has its own), max after it, growth (MB);
+    over = growth > limit."""
     names = sorted({k for s in samples for k in s if k != "t_s"})
     out: dict[str, Any] = {"limit_mb": limit_mb, "warmup_s": warmup, "processes": {},
                            "samples": samples}
@@ -518,7 +608,8 @@ def memory_report(samples: list[dict[str, Any]], warmup: float, limit_mb: float
         pts = [(s["t_s"], s[name]) for s in samples if s.get(name) is not None]
         if not pts:
             continue
-        after = [v for t, v in pts if t >= warmup] or [pts[-1][1]]
+        t_warm = pts[0][0] + warmup
+        after = [v for t, v in pts if t >= t_warm] or [pts[-1][1]]
         base = after[0]
         growth = (max(after) - base) / 1024.0
         out["processes"][name] = {"rss_start_mb": pts[0][1] / 1024.0,
@@ -592,6 +683,8 @@ class SoakConfig:
     command_timeout_cycles: int = 2
     slip_after: float | None = SLIP_AFTER_S  # s (None: never re-base; catch up in a burst)
     max_slip_fraction: float = MAX_SLIP_FRACTION
+    kill_solver_every: float | None = None  # s: SIGKILL the daemon's solver process this often
+    # (after the warm-up; the daemon must restart it and answer every cycle meanwhile)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -683,6 +776,9 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
                        if cfg.interface == "socketcan" else
                        f"bus timestamps of the log ({cfg.interface}: python-can's receive time)")},
     })
+    if rep.get("solver_kills"):
+        solver_recovery(aud.records, [k for k in rep["solver_kills"]["at"]
+                                      if k["pid"] is not None])
     d = rep.get("daemon") or {}
     rep["unanswered_by_cause"] = unanswered_causes(s, d)
     rep["alias_check"] = alias_check(d)
@@ -825,6 +921,21 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
         problems.append(f"the recorder lost {rep['recorder_dropped']} frame(s) (its receive "
                         "queue was full: it was not scheduled for seconds): the log and its "
                         "audit are incomplete")
+    kills = rep.get("solver_kills")
+    if kills:
+        restarts = int((rep.get("daemon") or {}).get("worker_restarts") or 0)
+        if restarts < kills["kills"]:
+            problems.append(f"the daemon restarted its solver {restarts} time(s) after "
+                            f"{kills['kills']} kill(s)")
+        if kills["no_solver_running"]:
+            problems.append(f"{kills['no_solver_running']} time(s) no solver process was "
+                            f"running {kills['every_s']:g} s after the previous kill (its "
+                            "restart had not finished)")
+        stuck = [k for k in kills["at"] if k["pid"] is not None and "resumed_after_s" in k
+                 and k["resumed_after_s"] is None]
+        if stuck:
+            problems.append(f"MPC did not resume after {len(stuck)} solver kill(s) (no ACTIVE "
+                            f"command within {kills['every_s']:g} s)")
     problems += rep["memory"]["over_limit"]
     problems += rep.get("process_errors", [])
     return {"ok": not problems, "problems": problems, "unanswered_allowed": allow}
@@ -914,12 +1025,20 @@ def _run_processes(cfg: SoakConfig, ctrl_channel: str, schedule, log_path: Path,
         if "recorder" in procs:
             watched["recorder"] = procs["recorder"].pid
         mem = MemorySampler(watched, interval).start()
+        killer = (SolverKiller(daemon.pid, cfg.kill_solver_every, cfg.warmup)
+                  if cfg.kill_solver_every else None)
         t_end = time.monotonic() + cfg.duration + 120.0
+        # every kill leaves a whole interval before the end for the restart and MPC's return
+        t_last = time.monotonic() + cfg.duration - (cfg.kill_solver_every or 0.0)
         while plant.poll() is None and time.monotonic() < t_end:
             if daemon.poll() is not None:
                 rep["process_errors"].append(f"the daemon exited early with {daemon.returncode}")
                 break
-            time.sleep(0.5)
+            if killer is not None and time.monotonic() < t_last:
+                killer.poll()
+            time.sleep(0.5 if killer is None else 0.1)
+        if killer is not None:
+            rep["solver_kills"] = killer.report()
         rep["memory_samples"] = mem.stop()
         rep["cpu_s"] = dict(mem.cpu)
         rep["cpu_window"] = mem.cpu_window()
@@ -1038,6 +1157,10 @@ def format_report(rep: dict[str, Any]) -> str:
         for f in rep["injector"]["faults"]:
             lines.append(f"  fault {f['kind']:9s} {','.join(map(str, f['frames'])) or 'all':10s}"
                          f" selected {f['selected']}, applied {f['applied']}")
+    k = rep.get("solver_kills")
+    if k:
+        lines.append(f"  solver killed {k['kills']} time(s) every {k['every_s']:g} s, daemon "
+                     f"restarts {(rep.get('daemon') or {}).get('worker_restarts')}")
     lines.append(format_summary(a))
     v = rep["verdict"]
     lines.append("SOAK OK" if v["ok"] else "SOAK FAILED: " + "; ".join(v["problems"]))

@@ -279,7 +279,10 @@ class ControlLoop:
             if rid is None and w.ready:
                 w.drain(self.clock)
             if rid is None and not w.ready and not self._poll_worker():
-                reason = "worker_down"
+                # no solver process (dead, or restarting): on the wire a solver failure, not a
+                # missed deadline (same E2E counter as the unsent fallback)
+                reason, cmd_mode = "worker_down", CommandMode.FALLBACK_SOLVER_FAILURE
+                msg = self._encode(passive_u, cmd_mode, ev.seq, counter=msg.data[1] & 0x0F)
             elif rid is None and w.outstanding >= self.cfg.timing.max_outstanding:
                 reason = "worker_busy"
             else:

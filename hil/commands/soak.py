@@ -2,7 +2,7 @@
 
     truck-hil soak --duration 10m [--interface socketcan --channel vcan0] [--faults F.yaml]
         [--controller mpc] [--log FILE] [--json] [--memory-limit-mb 50] [--warmup 5s]
-        [--slip-after-ms 5] [--max-slip-percent 2]
+        [--slip-after-ms 5] [--max-slip-percent 2] [--kill-solver-every 60s]
 
 Runs the plant node and the controller daemon as two OS processes on the channel (with
 ``--faults``: the daemon on ``--controller-channel`` behind the fault-injecting proxy), records
@@ -47,9 +47,18 @@ def _main(args: argparse.Namespace) -> int:
                                else None),
             command_timeout_cycles=args.command_timeout_cycles,
             slip_after=None if args.slip_after_ms < 0 else args.slip_after_ms / 1e3,
-            max_slip_fraction=args.max_slip_percent / 100.0)
+            max_slip_fraction=args.max_slip_percent / 100.0,
+            kill_solver_every=(S.parse_duration(args.kill_solver_every)
+                               if args.kill_solver_every else None))
         if cfg.memory_limit_mb <= 0:
             raise S.SoakError(f"--memory-limit-mb must be positive, got {cfg.memory_limit_mb}")
+        if cfg.kill_solver_every is not None:
+            if cfg.kill_solver_every <= 0:
+                raise S.SoakError("--kill-solver-every must be positive, got "
+                                  f"{args.kill_solver_every!r}")
+            if cfg.interface == "virtual":
+                raise S.SoakError("--kill-solver-every needs the daemon as its own process "
+                                  "(--interface socketcan); the virtual soak runs it in-process")
     except (S.SoakError, FaultConfigError) as exc:
         print(f"truck-hil soak: {exc}", file=sys.stderr)
         return S.EXIT_INPUT
@@ -116,6 +125,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--slip-after-ms", type=float, default=5.0,
                    help="the plant re-bases its clock on an instant later than this (default 5 "
                         "ms = one period; -1: never, catch up in a burst)")
+    p.add_argument("--kill-solver-every", metavar="DURATION",
+                   help="SIGKILL the daemon's solver process this often after the warm-up "
+                        "(e.g. 60s): the daemon must restart it, answering every cycle with "
+                        "the passive fallback meanwhile; the report's solver_kills")
     p.add_argument("--max-slip-percent", type=float, default=2.0,
                    help="verdict: max share of the run the plant's clock may slip (default 2)")
     p.set_defaults(func=_main)

@@ -496,3 +496,37 @@ def test_short_soak_on_vcan0_passes_its_verdict(short_soak):
     code, rep, _ = short_soak
     assert rep["verdict"]["ok"], rep["verdict"]["problems"]
     assert code == 0
+
+
+@pytest.mark.slow
+def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
+    """The soak SIGKILLs the daemon's solver process twice, 12 s apart: the daemon restarts
+    it each time (non-blocking, docs/daemon.md), answers the cycles meanwhile with the passive
+    fallback (reason worker_down on the daemon's side, solver failure on the wire), nothing
+    non-passive reaches the bus or the dampers, and MPC resumes after each kill."""
+    require_vcan("vcan0")
+    log = tmp_path / "kill.log"
+    ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
+    # UML: a restarted solver process builds its controller for several seconds of CPU
+    r = subprocess.run(CLI + ["soak", "--duration", "45s", "--warmup", "5s", "--controller",
+                              ctrl, "--kill-solver-every", "12s", "--log", str(log), "--json"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    rep = json.loads(r.stdout)
+    kills = rep["solver_kills"]
+    assert kills["kills"] == 2 and kills["no_solver_running"] == 0, kills
+    assert rep["daemon"]["worker_restarts"] >= 2, rep["daemon"]
+    assert rep["audit"]["non_passive"] == 0 and rep["plant"]["audit"]["non_passive_applied"] == 0
+    aud = audit_log(log)
+    assert aud.summary["non_passive"] == 0
+    for k in kills["at"]:
+        assert k["solver_failure_fallbacks"] > 0 and k["resumed_after_s"] is not None, kills
+        after = [r for r in aud.records if r.mode and k["wall"] < r.t_bus]
+        modes = [r.mode for r in after]
+        first_fb = modes.index("FALLBACK_SOLVER_FAILURE")
+        assert "ACTIVE" in modes[first_fb:]
+        # until MPC is back nothing but passive fallbacks (and degraded modes) were sent
+        back = next(r.t_bus for r in after[first_fb:] if r.mode == "ACTIVE")
+        assert back - k["wall"] == pytest.approx(k["resumed_after_s"], abs=1e-3)
+    problems = [p for p in rep["verdict"]["problems"] if "solver" in p]
+    assert not problems, problems

@@ -8,6 +8,7 @@ The closed loop with the real controller daemon is in test_demo.py.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import threading
 import time
@@ -45,10 +46,13 @@ class ScriptedController:
 
 class Responder:
     """Answers state n with f(n) unless ``answer(n)`` is False; ``corrupt(n)`` flips a CRC bit;
-    ``mode(n)`` sets the command mode (default PASSIVE)."""
+    ``mode(n)`` sets the command mode (default PASSIVE); ``delay(n)`` stalls the responder
+    before it sends (the answers after it queue up); ``lag(n)`` delays the answer on its way
+    to the plant in a FIFO (a gateway or a fault proxy: sent at the later of receipt + lag(n)
+    and the previous answer's departure, so never reordered)."""
 
     def __init__(self, channel: str, answer=None, corrupt=None, mode=None, delay=None,
-                 interface: str = "virtual") -> None:
+                 lag=None, interface: str = "virtual") -> None:
         self.bus = can.Bus(interface=interface, channel=channel)
         self.codec = Codec()
         self.rx = StateReceiver(self.codec)
@@ -56,6 +60,8 @@ class Responder:
         self.corrupt = corrupt or (lambda n: False)
         self.mode = mode or (lambda n: CommandMode.PASSIVE)
         self.delay = delay or (lambda n: 0.0)
+        self.lag = lag
+        self.fifo: collections.deque = collections.deque()  # (departure, frame)
         self.stop = threading.Event()
         self.n = -1
         self.statuses: list = []
@@ -64,7 +70,11 @@ class Responder:
 
     def _run(self) -> None:
         while not self.stop.is_set():
-            msg = self.bus.recv(0.02)
+            fifo = self.fifo
+            while fifo and fifo[0][0] <= time.monotonic():
+                self.bus.send(fifo.popleft()[1])
+            wait = 0.02 if not fifo else max(0.0, min(0.02, fifo[0][0] - time.monotonic()))
+            msg = self.bus.recv(wait)
             if msg is None:
                 continue
             if msg.arbitration_id == ID_DAMPER_STATUS:
@@ -82,6 +92,10 @@ class Responder:
                 out.data[0] ^= 0x01
             if self.delay(n):
                 time.sleep(self.delay(n))
+            if self.lag is not None:
+                due = time.monotonic() + self.lag(n)
+                self.fifo.append((max(due, self.fifo[-1][0]) if self.fifo else due, out))
+                continue
             self.bus.send(out)
 
     def close(self) -> None:
@@ -93,7 +107,8 @@ class Responder:
 def run_node(duration: float = 0.6, clock: str = "lockstep", interface: str = "virtual",
              channel: str | None = None, **kw):
     channel = channel or f"plant-node-test-{next(_ch)}"
-    responder_kw = {k: kw.pop(k) for k in ("answer", "corrupt", "mode", "delay") if k in kw}
+    responder_kw = {k: kw.pop(k) for k in ("answer", "corrupt", "mode", "delay", "lag")
+                    if k in kw}
     exc = build_scenario("random-road", PARAMS, PLANT_DT, duration=duration, t_start=0.2)
     resp = Responder(channel, interface=interface, **responder_kw)
     bus = can.Bus(interface=interface, channel=channel)
@@ -240,23 +255,67 @@ def test_answers_after_skipped_states_are_matched_to_their_own_state():
     assert "on_time" in res.applied_how[141:] or "late" in res.applied_how[141:]
 
 
-def test_a_controller_that_breaks_its_age_guarantee_is_flagged_and_not_applied_out_of_order():
+def assert_aliases_reattributed(res) -> list:
+    """No answer is left on the wrong state (f(n) is unique per state here); every answer
+    re-attributed after the fact was first matched exactly a whole number of sequence spans
+    (15 states) too new; the summary counts them. Returns the re-attributed records."""
+    for r in res.commands:
+        if r.state_n is not None:
+            assert np.array_equal(r.forces, f_of(r.state_n)), (r.state_n, r.forces)
+    re = [r for r in res.commands if r.realiased]
+    for r in re:
+        assert r.ambiguous and r.state_n is None and r.margin is None and r.latency is None
+        assert any(np.array_equal(r.forces, f_of(r.matched_n - 15 * k)) for k in (1, 2, 3)), \
+            r.matched_n
+    s = res.summary
+    assert s["realiased_commands"] == len(re)
+    assert s["realiased_applied"] == sum(bool(r.applied) for r in re)
+    assert s["audit"]["ambiguous_commands"] >= len(re)
+    return re
+
+
+def test_a_controller_that_breaks_its_age_guarantee_is_reattributed_and_flagged():
     """Real time; the controller stalls 0.1 s (20 cycles) on state 30, then works through the
     queue in order: its answers to 30..35 carry the 4-bit sequence of 45..50, which were sent
-    before them - online they cannot be told from answers after skipped states (the daemon's
-    age guarantee is what rules them out). The answers that follow show the alias: an answer
-    to an older state than the last one is flagged out of order (or a duplicate) and never
-    applied, and the audit fails."""
+    before them - online they cannot be told at first from answers after skipped states (the
+    daemon's age guarantee is what rules them out). The next in-order answer (36 or 37, to a
+    state below them) shows the alias: those answers are re-attributed as ambiguous, with
+    their checks withdrawn, the chain goes on from the new answer, and the audit fails."""
     exc, res = run_node(duration=0.8, clock="realtime", delay=lambda n: 0.1 if n == 30 else 0)
     a = res.summary["audit"]
-    flagged = [r for r in res.commands if r.ambiguous or r.out_of_order]
-    for r in flagged:
-        assert not r.applied and r.state_n is None
-    assert a["out_of_order_commands"] + a["duplicates"] + a["unmatched_commands"] > 0
-    assert not a["ok"]
-    for r in res.commands:  # only whole multiples of 15 states can alias
-        if r.state_n is not None and not np.array_equal(r.forces, f_of(r.state_n)):
-            assert any(np.array_equal(r.forces, f_of(r.state_n - 15 * k)) for k in (1, 2))
+    for r in res.commands:
+        if r.out_of_order:
+            assert not r.applied and r.state_n is None
+    assert len(assert_aliases_reattributed(res)) >= 5
+    assert a["duplicates"] == 0 and not a["ok"]
+
+
+def test_an_upstream_delay_spike_past_the_sequence_span_is_reattributed_not_misattributed():
+    """Real time; the answers reach the plant through a FIFO delay (a gateway, the fault
+    proxy) of 20 ms, and the answer to state 40 is held 88 ms: it and the answers queued behind
+    it arrive together about 17.6 periods after state 40, when 55..57 already carry the 4-bit
+    sequence of 40..42. The first of them match 55..57 (too new); the next answer of the burst
+    (to 43 or 44, below them) re-attributes them as ambiguous. Nothing is left on a wrong
+    state, none is a duplicate when the real answers to 55..57 arrive, and the run goes on
+    normally (the rig's watchdog check: the proxy delayed answers 73-130 ms in UML)."""
+    exc, res = run_node(duration=0.8, clock="realtime",
+                        lag=lambda n: 0.088 if n == 40 else 0.020)
+    a = res.summary["audit"]
+    re = assert_aliases_reattributed(res)
+    assert 1 <= len(re) <= 4, [r.matched_n for r in re]
+    assert a["duplicates"] == 0 and a["out_of_order_commands"] == 0
+    assert {r.matched_n for r in re} <= set(range(55, 59))
+    late = [r.state_n for r in res.commands if r.state_n is not None and r.state_n >= 60]
+    assert len(late) >= 0.9 * (res.states_sent - 60)  # the chain goes on after the burst
+
+
+def test_an_answer_below_the_chain_that_no_alias_explains_stays_out_of_order():
+    """The re-attribution only fires when the tail's older aliases fit between the answer
+    before the tail and the new one: a copy of an answer to a state that was answered before
+    (a replay) is a duplicate, and a run answered in order is untouched."""
+    exc, res = run_node(duration=0.4, clock="realtime")
+    assert res.summary["realiased_commands"] == 0
+    assert all(not r.ambiguous and not r.out_of_order for r in res.commands)
 
 
 def test_failsafe_request_mode_selects_the_failsafe_law():
@@ -464,3 +523,102 @@ def test_prune_moves_finished_records_out_and_keeps_recent_answers():
         assert all(r.state_n >= keep for r in node.records) and min(node._answers) >= keep
     finally:
         bus.shutdown()
+
+
+class MatcherBench:
+    """The damper ECU's matcher alone (PlantNode._on_frame), fed crafted frames: states n
+    'sent' at n * 5 ms (no bus traffic), commands with chosen bus times - deterministic."""
+
+    TS = 0.005
+
+    def __init__(self) -> None:
+        exc = build_scenario("random-road", PARAMS, PLANT_DT, duration=0.1, t_start=0.0)
+        self.bus = can.Bus(interface="virtual", channel=f"matcher-{next(_ch)}")
+        self.node = PlantNode(PARAMS, exc, self.bus, NodeConfig(clock="realtime"))
+        self.codec = Codec()
+
+    def send_states(self, upto: int) -> None:
+        node = self.node
+        for n in range(node._n_next, upto + 1):
+            t = n * self.TS
+            node._sent[n] = (t, t + 1e-4, np.zeros(4))
+            node._n_next = n + 1
+
+    def answer(self, n: int, t_bus: float):
+        """A fresh (in-sequence) command answering state n, seen at bus time t_bus; the
+        states sent by then are 'sent' first. Returns its record."""
+        self.send_states(int(np.floor(t_bus / self.TS - 1e-9)))
+        msg = self.codec.encode_command(DamperCommand(seq=n % 15, forces=f_of(n),
+                                                      mode=CommandMode.PASSIVE))
+        msg.timestamp = t_bus
+        self.node._on_frame(msg)
+        return self.node.records[-1]
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def matcher():
+    m = MatcherBench()
+    yield m
+    m.close()
+
+
+def test_matcher_reattributes_the_tail_that_an_in_order_answer_shows_too_new(matcher):
+    ts = matcher.TS
+    first = [matcher.answer(n, n * ts + 0.001) for n in range(40)]
+    assert [r.state_n for r in first] == list(range(40))
+    # a FIFO delay spike: 40..42 arrive 80 ms old, the queue behind them right after
+    spiked = [matcher.answer(n, n * ts + 0.080) for n in (40, 41, 42)]
+    spiked.append(matcher.answer(43, 0.2910))  # 76 ms old: 58 was sent at 0.290
+    assert [r.state_n for r in spiked] == [55, 56, 57, 58]  # what the sequence alone says
+    assert matcher.answer(44, 0.2912).state_n is None  # 71 ms old: past the age window
+    nxt = matcher.answer(45, 0.2914)  # an in-order answer below them
+    assert nxt.state_n == 45 and not nxt.out_of_order
+    for r, n in zip(spiked, (40, 41, 42, 43), strict=True):
+        assert r.realiased and r.ambiguous and r.state_n is None and r.matched_n == n + 15
+        assert r.margin is None and r.v_state is None
+    node = matcher.node
+    assert node.realiased == 4 and node.realiased_applied == 0
+    assert not {55, 56, 57, 58} & set(node._answers) and node._last_answered == 45
+    later = [matcher.answer(n, max(n * ts + 0.002, 0.2916 + 1e-4 * (n - 46)))
+             for n in range(46, 70)]
+    assert [r.state_n for r in later] == list(range(46, 70))  # 55..58: no duplicates
+    assert not any(r.duplicate or r.out_of_order for r in later)
+    s = node.summary()
+    assert s["realiased_commands"] == 4 and s["audit"]["ambiguous_commands"] == 4
+    assert s["audit"]["duplicates"] == 0 and s["audit"]["unmatched_commands"] == 1
+
+
+def test_matcher_keeps_out_of_order_what_no_alias_explains(matcher):
+    ts = matcher.TS
+    for n in range(47):
+        matcher.answer(n, n * ts + 0.001)
+    for n in (48, 49, 50):  # 47 skipped
+        matcher.answer(n, n * ts + 0.001)
+    # a late answer to the skipped 47: the tail 48..50 has no older alias in (46, 47)
+    odd = matcher.answer(47, 50 * ts + 0.002)
+    assert odd.out_of_order and odd.state_n is None
+    # a fresh copy of the answer to 45 (answered before): a duplicate, nothing re-attributed
+    dup = matcher.answer(45, 50 * ts + 0.003)
+    assert dup.duplicate and dup.state_n == 45
+    node = matcher.node
+    assert node.realiased == 0 and node._last_answered == 50
+    assert all(r.state_n == n for r, n in zip(node.records[47:50], (48, 49, 50), strict=True))
+
+
+def test_matcher_does_not_reach_past_what_was_pruned(matcher):
+    """An answer handed to the running audit (PlantNode.prune) is final: a tail that reaches
+    below the pruned part is not re-attributed (the new answer is out of order instead)."""
+    ts = matcher.TS
+    for n in range(40):
+        matcher.answer(n, n * ts + 0.001)
+    spiked = [matcher.answer(n, n * ts + 0.080) for n in (40, 41)]  # -> 55, 56
+    matcher.node.prune(56)  # 55 handed on
+    spiked.append(matcher.answer(42, 0.2860))  # 76 ms old -> 57
+    assert [r.state_n for r in spiked] == [55, 56, 57]
+    assert matcher.answer(43, 0.2861).state_n is None  # 71 ms old: unmatched
+    nxt = matcher.answer(44, 0.2862)
+    assert nxt.out_of_order and matcher.node.realiased == 0
+    assert spiked[2].state_n == 57 and not spiked[2].realiased

@@ -4,6 +4,7 @@ soak on the virtual bus whose log, audited by ``truck-hil audit``, reproduces th
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -52,6 +53,57 @@ def test_memory_report_growth_after_warmup():
     assert rep["processes"]["a"]["growth_mb"] == pytest.approx(2.0)
     assert rep["processes"]["b"]["growth_mb"] == pytest.approx(80.0)
     assert len(rep["over_limit"]) == 1 and rep["over_limit"][0].startswith("b grew 80.0 MB")
+
+
+def test_memory_report_gives_a_process_started_mid_run_its_own_warmup():
+    """A solver process started by a restart at t = 100 s builds its controller (RSS 20 ->
+    76 MB in its first seconds): that is its warm-up, not growth; growth after it counts."""
+    mb = 1024
+    samples = [{"t_s": 0.0, "d.solver": 76 * mb}, {"t_s": 90.0, "d.solver": 76 * mb},
+               {"t_s": 100.0, "d.solver.2": 20 * mb}, {"t_s": 103.0, "d.solver.2": 70 * mb},
+               {"t_s": 106.0, "d.solver.2": 76 * mb}, {"t_s": 200.0, "d.solver.2": 77 * mb}]
+    rep = S.memory_report(samples, warmup=5.0, limit_mb=50.0)
+    p = rep["processes"]["d.solver.2"]
+    assert p["rss_after_warmup_mb"] == 76 and p["growth_mb"] == pytest.approx(1.0)
+    assert rep["over_limit"] == []
+    samples[-1]["d.solver.2"] = 140 * mb
+    assert S.memory_report(samples, 5.0, 50.0)["over_limit"][0].startswith("d.solver.2 grew 64")
+
+
+def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_children():
+    import multiprocessing as mp
+
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_sleeper, daemon=True) for _ in range(2)]
+    m = S.MemorySampler({"me": os.getpid()}, 10.0)
+    try:
+        procs[0].start()
+        _wait_spawned(procs[0].pid)
+        m.sample()
+        procs[0].kill()
+        procs[0].join(10)
+        procs[1].start()
+        _wait_spawned(procs[1].pid)
+        m.sample()
+        names = {k for row in m.samples for k in row if k.startswith("me.")}
+        # besides the two solvers: `other` and multiprocessing's resource tracker, as childN
+        assert {"me.solver", "me.solver.2", "me.child0"} <= names, names
+        assert all(n.startswith("me.child") for n in names - {"me.solver", "me.solver.2"})
+        assert m.samples[-1]["me.solver.2"] > 0 and m.samples[0]["me.solver"] > 0
+    finally:
+        other.kill()
+        other.wait(5)
+        for p in procs:
+            if p.is_alive():
+                p.kill()
+
+
+def _wait_spawned(pid: int) -> None:
+    t_end = time.monotonic() + 20
+    while not S.is_spawned_worker(pid) and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert S.is_spawned_worker(pid)
 
 
 def _rep(**audit):
@@ -262,3 +314,82 @@ def test_duration_histogram_percentiles_match_numpy_in_fixed_memory():
     for key, q in (("p50", 50), ("p99", 99), ("p999", 99.9)):
         assert s[key] == pytest.approx(1e3 * np.percentile(x, q), abs=0.011), key
     assert h.counts.nbytes == size and S.DurationHistogram().summary()["p50"] is None
+
+
+def test_verdict_wants_a_solver_restart_per_kill():
+    r = _rep()
+    r["solver_kills"] = {"every_s": 20.0, "kills": 3, "no_solver_running": 0, "at": []}
+    r["daemon"] = {"worker_restarts": 3}
+    assert S.verdict(r)["ok"]
+    r["daemon"] = {"worker_restarts": 2}
+    (problem,) = S.verdict(r)["problems"]
+    assert "restarted its solver 2 time(s) after 3 kill(s)" in problem
+    r["daemon"] = {"worker_restarts": 3}
+    r["solver_kills"]["no_solver_running"] = 1
+    (problem,) = S.verdict(r)["problems"]
+    assert "no solver process was running 20 s after the previous kill" in problem
+    r["solver_kills"]["no_solver_running"] = 0
+    r["solver_kills"]["at"] = [{"pid": 7, "resumed_after_s": 2.5},
+                               {"pid": 8, "resumed_after_s": None}]
+    (problem,) = S.verdict(r)["problems"]
+    assert "MPC did not resume after 1 solver kill(s)" in problem
+
+
+def test_solver_recovery_times_the_return_of_active_commands_per_kill():
+    from types import SimpleNamespace as NS
+
+    modes = ["ACTIVE"] * 3 + ["FALLBACK_SOLVER_FAILURE"] * 4 + ["ACTIVE"] * 2 + \
+        ["FALLBACK_SOLVER_FAILURE"] * 3
+    recs = [NS(t_bus=10.0 + 0.5 * i, mode=m) for i, m in enumerate(modes)]
+    recs.insert(5, NS(t_bus=12.3, mode=""))  # an unusable frame: ignored
+    kills = [{"wall": 11.2, "pid": 1}, {"wall": 14.2, "pid": 2}]
+    S.solver_recovery(recs, kills)
+    assert kills[0]["resumed_after_s"] == pytest.approx(13.5 - 11.2)
+    assert kills[0]["solver_failure_fallbacks"] == 4
+    assert kills[1]["resumed_after_s"] is None and kills[1]["solver_failure_fallbacks"] == 3
+
+
+def _sleeper() -> None:
+    time.sleep(60)
+
+
+def test_solver_killer_finds_and_kills_the_spawned_child_only(tmp_path):
+    """solver_pid picks the multiprocessing-spawn child (the daemon's SolverWorker starts its
+    solver that way), not any other child; SolverKiller kills it on schedule and reports a
+    kill that found no solver as such."""
+    import multiprocessing as mp
+
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    p = mp.get_context("spawn").Process(target=_sleeper, daemon=True)
+    p.start()
+    try:
+        t_end = time.monotonic() + 20
+        while S.solver_pid(os.getpid()) is None and time.monotonic() < t_end:
+            time.sleep(0.05)
+        assert S.solver_pid(os.getpid()) == p.pid
+        k = S.SolverKiller(os.getpid(), every=0.05, start=0.0)
+        time.sleep(0.06)
+        k.poll()
+        p.join(10)
+        assert p.exitcode == -9  # SIGKILL
+        assert other.poll() is None  # the other child is untouched
+        time.sleep(0.06)
+        k.poll()  # nothing left to kill
+        rep = k.report()
+        assert rep["kills"] == 1 and rep["no_solver_running"] == 1
+        assert rep["at"][0]["pid"] == p.pid and rep["at"][1]["pid"] is None
+    finally:
+        other.kill()
+        other.wait(5)
+        if p.is_alive():
+            p.kill()
+
+
+def test_soak_cli_refuses_the_solver_killer_without_processes():
+    r = subprocess.run([sys.executable, "-m", "hil", "soak", "--interface", "virtual",
+                        "--duration", "1s", "--kill-solver-every", "10s"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--kill-solver-every needs the daemon as its own" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "hil", "soak", "--duration", "1s",
+                        "--kill-solver-every", "0s"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "duration" in r.stderr
