@@ -112,7 +112,11 @@ testing:  # TESTS ONLY: misbehaving solvers and run limits; never set on a vehic
   loop_stall_seqs: []
   loop_stall_s: 0.03              # s of a loop stall
   # the plant runs in lockstep (no newer state before this one is answered or timed out):
-  # timing.max_state_age may then exceed 14 periods minus the deadline
+  # timing.max_state_age may then exceed 14 periods minus the deadline, and the loop waits up to
+  # lockstep_solve_wait for its solver (no time budget) instead of falling back at the wall-
+  # clock deadline
   lockstep_plant: false
+  # s of wall time a lockstep daemon waits for its solver per state (testing.lockstep_plant)
+  lockstep_solve_wait: 0.5
   max_cycles: null                # stop after this many answered states
   max_seconds: null               # stop after this many seconds

@@ -595,11 +595,12 @@ class MemorySampler:
         return self.samples
 
 
-def memory_report(samples: list[dict[str, Any]], warmup: float, limit_mb: float
-                  ) -> dict[str, Any]:
+def memory_report(samples: list[dict[str, Any]], warmup: float, limit_mb: float,
+                  ready: dict[str, float] | None = None) -> dict[str, Any]:
     """Per process: RSS at the end of its warm-up (``warmup`` s from its first sample: a
-    solver process started by a restart mid-run has its own), max after it, growth (MB);
-    over = growth > limit."""
+    solver process started by a restart mid-run has its own; ``ready``: series -> t_s from
+    which it counts instead, e.g. when a restarted solver answered again), max after it,
+    growth (MB); over = growth > limit."""
     names = sorted({k for s in samples for k in s if k != "t_s"})
     out: dict[str, Any] = {"limit_mb": limit_mb, "warmup_s": warmup, "processes": {},
                            "samples": samples}
@@ -608,11 +609,12 @@ def memory_report(samples: list[dict[str, Any]], warmup: float, limit_mb: float
         pts = [(s["t_s"], s[name]) for s in samples if s.get(name) is not None]
         if not pts:
             continue
-        t_warm = pts[0][0] + warmup
+        t_warm = max(pts[0][0] + warmup, (ready or {}).get(name, -math.inf))
         after = [v for t, v in pts if t >= t_warm] or [pts[-1][1]]
         base = after[0]
         growth = (max(after) - base) / 1024.0
-        out["processes"][name] = {"rss_start_mb": pts[0][1] / 1024.0,
+        out["processes"][name] = {"from_s": pts[0][0], "baseline_s": round(t_warm, 3),
+                                  "rss_start_mb": pts[0][1] / 1024.0,
                                   "rss_after_warmup_mb": base / 1024.0,
                                   "rss_max_mb": max(v for _, v in pts) / 1024.0,
                                   "rss_end_mb": pts[-1][1] / 1024.0, "growth_mb": growth}
@@ -792,9 +794,21 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
                                       "audit", {}).get("e2e_errors")}
     rep["cpu_budget"] = cpu_budget(rep.get("cpu_window") or {}, rep.get("plant") or {})
     rep["memory"] = memory_report(rep.pop("memory_samples", []), cfg.warmup,
-                                  cfg.memory_limit_mb)
+                                  cfg.memory_limit_mb, solver_ready(rep))
     rep["verdict"] = verdict(rep)
     return (EXIT_OK if rep["verdict"]["ok"] else EXIT_VIOLATION), rep
+
+
+def solver_ready(rep: dict[str, Any]) -> dict[str, float]:
+    """Memory series of the solver processes the soak's kills started (``daemon.solver.2``
+    for the first kill's restart, ...) -> t_s when MPC answered again (the kill's t_s +
+    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 10-22 s
+    measured), which is start-up, not growth. Only when every restart was a kill's."""
+    kills = [k for k in (rep.get("solver_kills") or {}).get("at", []) if k["pid"] is not None]
+    if not kills or int((rep.get("daemon") or {}).get("worker_restarts") or 0) != len(kills):
+        return {}
+    return {f"daemon.solver.{i + 2}": k["t_s"] + k["resumed_after_s"]
+            for i, k in enumerate(kills) if k.get("resumed_after_s") is not None}
 
 
 def cpu_budget(window: dict[str, dict[str, float]], plant: dict[str, Any],

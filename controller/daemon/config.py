@@ -211,7 +211,12 @@ class TestingSection:
     lockstep_plant: bool = _f(False, kind="bool",
                               doc="the plant runs in lockstep (no newer state before this one "
                                   "is answered or timed out): timing.max_state_age may then "
-                                  "exceed 14 periods minus the deadline")
+                                  "exceed 14 periods minus the deadline, and the loop waits "
+                                  "up to lockstep_solve_wait for its solver (no time budget) "
+                                  "instead of falling back at the wall-clock deadline")
+    lockstep_solve_wait: float = _f(0.5, kind="float", lo=0.001, hi=10.0,
+                                    doc="s of wall time a lockstep daemon waits for its solver "
+                                        "per state (testing.lockstep_plant)")
     max_cycles: int | None = _f(None, kind="int", lo=1, nullable=True,
                                 doc="stop after this many answered states")
     max_seconds: float | None = _f(None, kind="float", lo=0.0, nullable=True,

@@ -215,6 +215,11 @@ class ControlLoop:
         t_arr = min(ev.t_arrival, now)
         deadline = t_arr + self.cfg.timing.deadline
         send_at = deadline - self.cfg.timing.deadline_margin
+        if self.cfg.testing.lockstep_plant:
+            # simulated time: the plant waits for this answer, so the loop waits for its
+            # solver (and gives it no budget): the answers then depend on the states only,
+            # as in the offline loop (the wall-clock deadline is the real-time runs' test)
+            send_at = max(send_at, t_arr + self.cfg.testing.lockstep_solve_wait)
         st = self.stats
         st.states += 1
         rate_ref = self.safety.rate_reference()
@@ -376,6 +381,7 @@ class ControlLoop:
         if self.on_command is not None:
             self.on_command(msg, {"seq": ev.seq, "seq64": seq64, "mode": cmd_mode,
                                   "reason": reason, "t_arrival": t_arr, "t_sent": t_sent,
+                                  "sent": sent,
                                   "t_start": now, "deadline": deadline,
                                   "t_drained": self._t_drained,
                                   "forces": np.asarray(forces), "v": v, "solve": solve,
@@ -434,6 +440,7 @@ class ControlLoop:
         if self.on_command is not None:
             self.on_command(msg, {"seq": ev.seq, "seq64": seq64, "mode": mode,
                                   "reason": reason, "t_arrival": t_arr, "t_sent": t_sent,
+                                  "sent": sent,
                                   "t_start": t_sent, "deadline": deadline,
                                   "t_drained": self._t_drained, "forces": np.asarray(forces),
                                   "v": v, "solve": math.nan, "solve_cpu": math.nan,
@@ -478,8 +485,8 @@ class ControlLoop:
         The anytime solver must stop early enough for its answer to cross the pipe and be
         checked before send_at: deadline_margin is reserved for that as well."""
         t_req = self.clock()
-        budget = min(self.cfg.controller.time_budget,
-                     max(send_at - t_req - self.cfg.timing.deadline_margin, 0.0))
+        cap = math.inf if self.cfg.testing.lockstep_plant else self.cfg.controller.time_budget
+        budget = min(cap, max(send_at - t_req - self.cfg.timing.deadline_margin, 0.0))
         try:
             return w.request(seq64, meas, budget, t_req), t_req
         except (OSError, ValueError):

@@ -51,30 +51,6 @@ class _SeveredBus:
         pass
 
 
-def _lockstep_worker_class():
-    """SolverWorker for lockstep: the daemon's solver is not bound by the wall clock.
-
-    In simulated time the plant waits for every answer, so the daemon waits for its solver
-    (up to ``LOCKSTEP_SOLVE_WAIT`` s of wall time) instead of falling back at the wall-clock
-    deadline, and gives it ``LOCKSTEP_BUDGET`` instead of the time left before that deadline:
-    the MPC then solves as in the offline loop (no budget). Real-time runs use the daemon
-    unchanged; its deadline path is what they test."""
-    from controller.daemon.worker import SolverWorker
-
-    class LockstepWorker(SolverWorker):
-        def request(self, seq64, meas, budget, now):  # type: ignore[override]
-            return super().request(seq64, meas, LOCKSTEP_BUDGET, now)
-
-        def wait(self, rid, deadline, clock=time.monotonic):  # type: ignore[override]
-            return super().wait(rid, time.monotonic() + LOCKSTEP_SOLVE_WAIT, time.monotonic)
-
-    return LockstepWorker
-
-
-LOCKSTEP_SOLVE_WAIT = 0.5  # s of wall time the lockstep daemon waits for its solver
-LOCKSTEP_BUDGET = 0.1  # s, solver budget in lockstep (the config's maximum)
-
-
 class DaemonThread:
     """The controller daemon's ControlLoop on its own bus object, in a thread of this process.
 
@@ -84,7 +60,7 @@ class DaemonThread:
 
     def __init__(self, interface: str, channel: str, controller: str = "passive",
                  params_path: str | None = None, overrides: dict[str, dict] | None = None,
-                 log_level: str = "error", lockstep: bool = False) -> None:
+                 log_level: str = "error") -> None:
         from controller.daemon.config import load_config
         from controller.daemon.logs import JsonLog
         from controller.daemon.main import worker_spec
@@ -105,8 +81,7 @@ class DaemonThread:
         self.params = load_params(cfg.controller.params)
         self.log = JsonLog(cfg.observability.log_level)
         self.wire = DbcWire(cfg.bus.dbc)
-        worker_cls = _lockstep_worker_class() if lockstep else SolverWorker
-        self.worker = worker_cls(worker_spec(cfg))
+        self.worker = SolverWorker(worker_spec(cfg))
         self.bus: can.BusABC | None = None
         self.loop: Any = None
         self.thread: threading.Thread | None = None
@@ -228,10 +203,9 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
         # the state up (a loaded machine), as the offline run does.
         overrides.setdefault("testing", {}).setdefault("lockstep_plant", True)
         overrides.setdefault("timing", {}).setdefault("max_state_age", 1.0)
-        # The daemon's solver is not bound by the wall-clock deadline either (see
-        # _lockstep_worker_class): its answers then depend on the states only.
-    daemon = DaemonThread(interface, channel, controller, params_path, overrides,
-                          lockstep=clock == "lockstep")
+        # With lockstep_plant the daemon also waits for its solver (testing.lockstep_solve_wait)
+        # instead of the wall-clock deadline: its answers then depend on the states only.
+    daemon = DaemonThread(interface, channel, controller, params_path, overrides)
     recorder = BusRecorder(interface, channel)  # the soak's recorder, frames kept in memory
     plant_bus = open_bus(interface, channel)
     old_switch = sys.getswitchinterval()

@@ -68,6 +68,11 @@ class StateSender:
     def __init__(self, channel: str, n: int, mutate: Callable | None = None,
                  skip: Callable[[int], bool] | None = None, interface: str = "virtual") -> None:
         self.bus = can.Bus(interface=interface, channel=channel)
+        sock = getattr(self.bus, "socket", None)
+        if sock is not None:  # SocketCAN: room for a second of traffic if this thread stalls
+            import socket
+
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.codec = Codec()
         self.n, self.mutate, self.skip = n, mutate, skip
         self.seen = Seen()
@@ -194,10 +199,14 @@ def match_commands(seen: Seen) -> dict[int, tuple[float, object]]:
     sent before the command, the forces must be those reported, no state answered twice."""
     cmds = [(t, c) for t, c in seen.commands
             if c.mode.name not in ("FAILSAFE_NO_INPUT", "SHUTDOWN")]
-    assert len(cmds) == len(seen.records), (len(cmds), len(seen.records))
+    # a frame the kernel refused (full device queue: the loop counts a tx error and a missed
+    # deadline) is not on the bus; every one it put there must have reached the listener
+    sent = [r for r in seen.records if r.get("sent", True)]
+    assert len(cmds) == len(sent), (f"{len(cmds)} command frames seen, {len(sent)} sent by the "
+                                    f"loop ({len(seen.records) - len(sent)} refused by the bus)")
     by_v = {v.tobytes(): (k, ts) for k, ts, v in seen.states}
     out: dict[int, tuple[float, object]] = {}
-    for (t, cmd), rec in zip(cmds, seen.records, strict=True):
+    for (t, cmd), rec in zip(cmds, sent, strict=True):
         key = np.asarray(rec["v"], dtype=float).tobytes()
         assert key in by_v, f"command answers a state that was never sent: v={rec['v']}"
         k, ts = by_v[key]
@@ -207,6 +216,9 @@ def match_commands(seen: Seen) -> dict[int, tuple[float, object]]:
         assert k not in out, f"state {k} answered twice"
         out[k] = (t, cmd)
         rec["k"] = k
+    for rec in seen.records:  # refused by the bus: its state, for the per-cycle checks
+        if "k" not in rec:
+            rec["k"] = by_v[np.asarray(rec["v"], dtype=float).tobytes()][0]
     for rec in seen.skipped:  # stale states the loop skipped: identified the same way
         k, _ = by_v[np.asarray(rec["v"], dtype=float).tobytes()]
         rec["k"] = k

@@ -50,10 +50,11 @@ SLIP_AFTER = 0.005  # s: the plant re-bases its clock when stalled longer (no st
 MAX_STATE_AGE = 0.045  # s: the daemon answers states up to this old (9 cycles < 15: no alias)
 TOL_N = force_tolerance()
 FALLBACK_MODES = {m.name for m in CommandMode if m.is_fallback}
-# lockstep: the plant sends no new state before the answer, so no answer can alias; states are
-# answered up to 60 ms after arrival however slow the daemon is (UML) instead of skipped
+# lockstep: the plant sends no new state before the answer, so no answer can alias: states are
+# answered however late the daemon picks them up (UML), and the daemon waits for its solver
+# (testing.lockstep_plant: no wall-clock deadline, no budget), as hil.commands.demo does
 LOCKSTEP_CFG = {"watchdog": {"late_after": 0.5, "state_timeout": 2.0},
-                "timing": {"max_state_age": 0.06}}  # daemon limit: + deadline < 14 Ts
+                "timing": {"max_state_age": 1.0}, "testing": {"lockstep_plant": True}}
 
 
 class Rig:
@@ -282,10 +283,9 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
     aud = audit_messages(read_messages(rig.log), max_age=1.0)
     assert_passive_and_matched(aud, plant)
     assert set(plant["actuation"]) == {"on_time"}, plant["actuation"]
-    misses = aud.summary["modes"].get("FALLBACK_DEADLINE_MISS", 0)
-    if controller == "mpc" and misses:
-        pytest.skip(f"the daemon missed its wall-clock deadline on {misses} cycles in UML: those "
-                    "cycles are passive fallbacks, so the run cannot equal the offline MPC run")
+    # no cycle fell back: the lockstep daemon waited for its solver (before 2026-12-13 it kept
+    # its wall-clock deadline, missed it on ~170 cycles in UML, and this check was skipped)
+    assert "FALLBACK_DEADLINE_MISS" not in aud.summary["modes"], aud.summary["modes"]
     off = _offline_metrics(controller, 2.0, 0.5)
     for key in ("az_w_rms", "ax_w_rms", "pitch_rms", "tire_force_rms"):
         assert _rel(plant["metrics"][key], off[key]) < tol, key

@@ -68,6 +68,25 @@ def test_memory_report_gives_a_process_started_mid_run_its_own_warmup():
     assert rep["over_limit"] == []
     samples[-1]["d.solver.2"] = 140 * mb
     assert S.memory_report(samples, 5.0, 50.0)["over_limit"][0].startswith("d.solver.2 grew 64")
+    # from when it answered again (a kill's resume time): its build is not counted
+    samples[-1]["d.solver.2"] = 77 * mb
+    samples[3]["d.solver.2"] = 40 * mb  # still building 3 s after its start
+    assert S.memory_report(samples, 5.0, 50.0)["processes"]["d.solver.2"]["growth_mb"] == 1.0
+    samples[4]["d.solver.2"] = 40 * mb  # 6 s after: past the plain warm-up, still building
+    assert S.memory_report(samples, 5.0, 50.0)["processes"]["d.solver.2"]["growth_mb"] == 37.0
+    rep = S.memory_report(samples, 5.0, 50.0, ready={"d.solver.2": 150.0})
+    assert rep["processes"]["d.solver.2"]["growth_mb"] == 0.0
+    assert rep["processes"]["d.solver.2"]["baseline_s"] == 150.0
+
+
+def test_solver_ready_maps_each_kill_to_the_solver_its_restart_started():
+    rep = {"solver_kills": {"at": [{"pid": 5, "t_s": 100.0, "resumed_after_s": 9.5},
+                                   {"pid": None, "t_s": 200.0},
+                                   {"pid": 6, "t_s": 300.0, "resumed_after_s": None}]},
+           "daemon": {"worker_restarts": 2}}
+    assert S.solver_ready(rep) == {"daemon.solver.2": 109.5}
+    rep["daemon"]["worker_restarts"] = 3  # a restart that was not a kill's: no mapping
+    assert S.solver_ready(rep) == {}
 
 
 def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_children():
