@@ -28,8 +28,8 @@ faults), lost/invalid frames by cause, memory over time, the injector's counters
 verdict. The soak fails (exit 1) when any command was non-passive (bus log or applied at the
 damper), any cycle was left without a command (beyond the cycles the injector broke on purpose),
 or a process's memory grew by more than ``memory_limit_mb`` after the warm-up; with the killer
-also when the daemon restarted its solver fewer times than it was killed, or when a kill found
-no solver running (the previous restart had not finished within the interval).
+also when the daemon restarted its solver fewer times than it was killed, when a kill found
+no solver running, or when MPC did not answer again after a kill.
 """
 
 from __future__ import annotations
@@ -802,7 +802,7 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
 def solver_ready(rep: dict[str, Any]) -> dict[str, float]:
     """Memory series of the solver processes the soak's kills started (``daemon.solver.2``
     for the first kill's restart, ...) -> t_s when MPC answered again (the kill's t_s +
-    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 10-22 s
+    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 3.9-21.9 s
     measured), which is start-up, not growth. Only when every restart was a kill's."""
     kills = [k for k in (rep.get("solver_kills") or {}).get("at", []) if k["pid"] is not None]
     if not kills or int((rep.get("daemon") or {}).get("worker_restarts") or 0) != len(kills):
