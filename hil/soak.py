@@ -500,7 +500,8 @@ class SolverKiller:
 
 def solver_recovery(records: list, kills: list[dict[str, Any]]) -> None:
     """Per kill (in place): ``resumed_after_s``, bus s from the kill to the first ACTIVE command
-    after it before the next kill (None: MPC did not resume in that window), and
+    after its first FALLBACK_SOLVER_FAILURE, before the next kill (None: MPC did not resume in
+    that window), and
     ``solver_failure_fallbacks``, the FALLBACK_SOLVER_FAILURE commands in that window.
     ``records``: the log audit's, in bus-time order; ``kills``: SolverKiller.kills."""
     t = np.array([r.t_bus for r in records if r.mode], dtype=float)
@@ -509,7 +510,10 @@ def solver_recovery(records: list, kills: list[dict[str, Any]]) -> None:
         t_next = kills[i + 1]["wall"] if i + 1 < len(kills) else math.inf
         lo, hi = np.searchsorted(t, [k["wall"], t_next])
         window = modes[lo:hi]
-        active = next((j for j, m in enumerate(window) if m == "ACTIVE"), None)
+        # an ACTIVE command right after the kill may be an answer solved before it: MPC is back
+        # at the first ACTIVE after the first solver-failure fallback (the daemon saw it die)
+        fb = next((j for j, m in enumerate(window) if m == "FALLBACK_SOLVER_FAILURE"), 0)
+        active = next((j for j, m in enumerate(window) if m == "ACTIVE" and j > fb), None)
         k["resumed_after_s"] = (None if active is None
                                 else round(float(t[lo + active] - k["wall"]), 3))
         k["solver_failure_fallbacks"] = window.count("FALLBACK_SOLVER_FAILURE")

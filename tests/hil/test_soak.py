@@ -357,14 +357,15 @@ def test_verdict_wants_a_solver_restart_per_kill():
 def test_solver_recovery_times_the_return_of_active_commands_per_kill():
     from types import SimpleNamespace as NS
 
-    modes = ["ACTIVE"] * 3 + ["FALLBACK_SOLVER_FAILURE"] * 4 + ["ACTIVE"] * 2 + \
+    # an ACTIVE answer solved before the kill still goes out after it (at 11.5): not a resume
+    modes = ["ACTIVE"] * 4 + ["FALLBACK_SOLVER_FAILURE"] * 3 + ["ACTIVE"] * 2 + \
         ["FALLBACK_SOLVER_FAILURE"] * 3
     recs = [NS(t_bus=10.0 + 0.5 * i, mode=m) for i, m in enumerate(modes)]
     recs.insert(5, NS(t_bus=12.3, mode=""))  # an unusable frame: ignored
     kills = [{"wall": 11.2, "pid": 1}, {"wall": 14.2, "pid": 2}]
     S.solver_recovery(recs, kills)
     assert kills[0]["resumed_after_s"] == pytest.approx(13.5 - 11.2)
-    assert kills[0]["solver_failure_fallbacks"] == 4
+    assert kills[0]["solver_failure_fallbacks"] == 3
     assert kills[1]["resumed_after_s"] is None and kills[1]["solver_failure_fallbacks"] == 3
 
 
