@@ -500,7 +500,7 @@ def test_short_soak_on_vcan0_passes_its_verdict(short_soak):
 
 @pytest.mark.slow
 def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
-    """The soak SIGKILLs the daemon's solver process twice, 12 s apart: the daemon restarts
+    """The soak SIGKILLs the daemon's solver process twice, 15 s apart: the daemon restarts
     it each time (non-blocking, docs/daemon.md), answers the cycles meanwhile with the passive
     fallback (reason worker_down on the daemon's side, solver failure on the wire), nothing
     non-passive reaches the bus or the dampers, and MPC resumes after each kill."""
@@ -508,8 +508,9 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
     log = tmp_path / "kill.log"
     ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
     # UML: a restarted solver process builds its controller for several seconds of CPU
-    r = subprocess.run(CLI + ["soak", "--duration", "45s", "--warmup", "5s", "--controller",
-                              ctrl, "--kill-solver-every", "12s", "--log", str(log), "--json"],
+    # (3.9-21.9 s measured in UML soaks): each kill gets 15 s for MPC to come back
+    r = subprocess.run(CLI + ["soak", "--duration", "55s", "--warmup", "5s", "--controller",
+                              ctrl, "--kill-solver-every", "15s", "--log", str(log), "--json"],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     rep = json.loads(r.stdout)
