@@ -380,15 +380,13 @@ def run_plant(interface: str, channel: str, duration: float, params_path: str | 
     from hil.faults import raise_receive_buffer
     from hil.offline import PLANT_DT
     from hil.plant_node import PLANT_RECEIVE_IDS, NodeConfig
+    from hil.sched import try_sched_fifo
     from plant.params import load_params
 
     params = load_params(params_path)
     segs = soak_segments(params, PLANT_DT, segment, seed=seed)
     if rt_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
-        except (OSError, AttributeError) as exc:
-            print(f"soak plant: SCHED_FIFO {rt_priority} not permitted ({exc})", file=sys.stderr)
+        try_sched_fifo(rt_priority, "soak plant")
     bus = open_node_bus(interface, channel, PLANT_RECEIVE_IDS)
     raise_receive_buffer(bus)
     try:

@@ -28,6 +28,8 @@ import time
 import can
 import numpy as np
 
+from hil.sched import try_sched_fifo
+
 _channels = itertools.count()
 
 
@@ -147,10 +149,7 @@ def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, time
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     if fifo_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
-        except OSError:
-            pass
+        try_sched_fifo(fifo_priority)
     frames = _states(n, Codec())
     bus = SocketPairBus(sock)
     ready.set()
@@ -253,11 +252,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     if cpus is not None and proc is None:
         os.sched_setaffinity(0, {cpus[0]})  # this thread is the source
     if fifo and proc is None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority + 1, 99)))
-            src_fifo = True
-        except OSError:
-            pass
+        src_fifo = try_sched_fifo(min(priority + 1, 99))
     try:
         time.sleep(0.2)
         if proc is not None:

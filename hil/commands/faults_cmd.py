@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import sys
 import threading
 from pathlib import Path
+
+from hil.sched import try_sched_fifo
 
 
 def parse_fault_arg(text: str) -> dict:
@@ -56,14 +57,8 @@ def _main(args: argparse.Namespace) -> int:
         print(f"truck-hil faults: --rt-priority must be 0-99, got {args.rt_priority}",
               file=sys.stderr)
         return 2
-    fifo = False
-    if args.rt_priority:  # before the proxy's threads start: they inherit it
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-            fifo = True
-        except (OSError, AttributeError) as exc:
-            print(f"truck-hil faults: SCHED_FIFO {args.rt_priority} not permitted ({exc}); "
-                  "running at normal priority", file=sys.stderr)
+    # before the proxy's threads start: they inherit it
+    fifo = bool(args.rt_priority) and try_sched_fifo(args.rt_priority, "truck-hil faults")
     try:
         a = open_bus(args.interface, args.plant_side)
         b = open_bus(args.interface, args.controller_side)

@@ -309,10 +309,9 @@ def test_an_upstream_delay_spike_past_the_sequence_span_is_reattributed_not_misa
     assert len(late) >= 0.9 * (res.states_sent - 60)  # the chain goes on after the burst
 
 
-def test_an_answer_below_the_chain_that_no_alias_explains_stays_out_of_order():
-    """The re-attribution only fires when the tail's older aliases fit between the answer
-    before the tail and the new one: a copy of an answer to a state that was answered before
-    (a replay) is a duplicate, and a run answered in order is untouched."""
+def test_a_run_answered_in_order_reattributes_nothing():
+    """Real time, every state answered at once: no answer is re-attributed, none flagged (the
+    cases where re-attribution must not fire are the matcher tests below)."""
     exc, res = run_node(duration=0.4, clock="realtime")
     assert res.summary["realiased_commands"] == 0
     assert all(not r.ambiguous and not r.out_of_order for r in res.commands)
