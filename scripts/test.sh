@@ -39,9 +39,9 @@ if [ -x .venv/bin/hadolint ]; then
 else
     echo "=== test.sh: hadolint not installed (scripts/setup.sh --dev installs it): Dockerfile not linted"
 fi
-step "pytest host (not vcan)" 1 "$PY" -m pytest -q --durations=10 -m "not vcan" "$@"
+step "pytest host (not vcan)" 1 "$PY" -m pytest -q -rfEsxX --durations=10 -m "not vcan" "$@"
 step "pytest vcan (in vcan-run)" 1 .venv/bin/truck-hil vcan-run --verbose --vcans vcan0,vcan1 \
-    --timeout "${TRUCK_HIL_VCAN_TIMEOUT:-3000}" -- "$PY" -m pytest -q -m vcan "$@"
+    --timeout "${TRUCK_HIL_VCAN_TIMEOUT:-3000}" -- "$PY" -m pytest -q -rfEsxX -m vcan "$@"
 if [ ${#failed[@]} -gt 0 ]; then
     echo "=== test.sh: FAILED: ${failed[*]}" >&2
     exit 1

@@ -154,16 +154,17 @@ class Rig:
                     p.wait(5)
 
 
-# Inside User-Mode Linux these real-time rig checks run for real (not skipped) but are expected
-# to fail for now: the plant node, the recorder and the clock slip fit UML's one CPU, the
-# daemon's loop does not (measured 2026-12-12: ~52 % of the CPU with mpc-c, ~50 % idle; states
-# picked up up to 1.5 s late and skipped as stale; docs/soak.md "After the rig diet"). Not
-# strict: an XPASS shows when the daemon fits. On a host with SocketCAN they must pass.
+# Inside User-Mode Linux the two timing checks (every cycle answered by its deadline, jitter
+# bounds; the short soak's verdict) run for real but are expected to fail now and then: the
+# rig's processes share one guest CPU on a shared host, and a stall of the guest longer than
+# the 45 ms answer window leaves a cycle unanswered (docs/soak.md: 10-minute UML soaks pass,
+# and fail on such stalls). Not strict: an XPASS shows when it fits. On a host with SocketCAN
+# they must pass. Every behaviour check (passivity, matching, fallbacks, watchdogs, latch,
+# fail-safe, recovery) is strict everywhere, UML included.
 uml_daemon_lag = pytest.mark.xfail(
     os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml", strict=False,
     reason="UML: the rig's processes share one guest CPU on a shared host and stall now and "
-           "then (docs/soak.md: the daemon loop, 2026-12-12; the fault proxy's delay, "
-           "2026-12-13); the check runs and reports")
+           "then (docs/soak.md); the timing check runs and reports")
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
@@ -220,23 +221,56 @@ def assert_answered_by_deadline_or_fallback(aud) -> None:
                       f"{max(r.latency for r in late) * 1e3:.2f} ms (UML)")
 
 
+def assert_recovered(aud, t_event: float, run: int = 100) -> None:
+    """After the event (bus time, s) the daemon drives the dampers again: some `run`
+    consecutive answers (0.5 s) are all ACTIVE or FALLBACK_DEADLINE_MISS (a cycle reached late
+    is answered with that passive fallback: the machine's doing), at least 80 % of them
+    ACTIVE. A window anywhere after the event, not the run's last second: a UML stall near the
+    end must not hide a recovery that happened."""
+    modes = [r.mode for r in aud.records if r.state_n is not None and r.t_bus > t_event]
+    ok = np.array([m in ("ACTIVE", "FALLBACK_DEADLINE_MISS") for m in modes], dtype=int)
+    act = np.array([m == "ACTIVE" for m in modes], dtype=int)
+    assert len(modes) >= run, f"{len(modes)} answers after the event"
+    win_ok = np.convolve(ok, np.ones(run, dtype=int), "valid")
+    win_act = np.convolve(act, np.ones(run, dtype=int), "valid")
+    good = (win_ok == run) & (win_act >= 0.8 * run)
+    assert good.any(), (f"no {run} answers in a row ACTIVE/deadline fallback after the event "
+                        f"(best {win_ok.max()}, modes {set(modes)})")
+
+
 def applied_never_active(plant: dict) -> None:
     a = plant["audit"]
     assert a["non_passive"] == 0, f"{a['violations']}{_env(plant)}"
 
 
 # -- every command passive, matched one-to-one, by the deadline --------------------------------
-@uml_daemon_lag
-def test_realtime_run_every_command_passive_matched_and_on_time(rig):
-    rig.start_daemon("skyhook")
-    rig.start_recorder()
-    plant = rig.plant(duration=6.0, settle=1.0)
-    aud, daemon = finish(rig)
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory):
+    """One 6 s real-time skyhook run (plant, daemon, recorder), judged by the two tests below:
+    what must hold anywhere (passivity, one-to-one matching) and the timing."""
+    r = Rig(tmp_path_factory.mktemp("realtime"), require_vcan("vcan0"))
+    try:
+        r.start_daemon("skyhook")
+        r.start_recorder()
+        plant = r.plant(duration=6.0, settle=1.0)
+        aud, daemon = finish(r)
+    finally:
+        r.close()
+    return aud, daemon, plant
+
+
+def test_realtime_run_every_command_passive_and_matched(realtime_run):
+    aud, _, plant = realtime_run
     assert_passive_and_matched(aud, plant)
     applied_never_active(plant)
+    assert aud.summary["states"] == plant["states_sent"] >= 1395  # the plant slips, never skips
+
+
+@uml_daemon_lag
+def test_realtime_run_answered_on_time_with_bounded_jitter(realtime_run):
+    aud, daemon, plant = realtime_run
     s = aud.summary
     assert s["unanswered_states"] == 0, f"{s['violations']}{_env(plant)}"
-    assert s["states"] == plant["states_sent"] >= 1395  # the plant slips, never skips a state
     assert_answered_by_deadline_or_fallback(aud)
     # jitter after warm-up, UML bounds (one CPU for the rig, a shared host that stalls it):
     # latency p50 well inside the deadline, p99 within the deadline + UML slack, the command
@@ -292,7 +326,6 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
 
 
 # -- deadline fallback on injected slow solves ------------------------------------------------
-@uml_daemon_lag
 def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
     slow, block = [300, 301, 450], 600
     rig.start_daemon("skyhook", config={"testing": {"slow_seqs": slow, "slow_s": 0.008,
@@ -311,12 +344,13 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
     for n in (302, 451):
         assert by_state[n].mode in ("ACTIVE", "FALLBACK_DEADLINE_MISS"), by_state[n].mode
     assert any(by_state[n].mode == "ACTIVE" for n in range(block + 1, block + 40))
-    assert daemon["deadline_misses"] >= len(slow) + 1
+    # the daemon counts them as deadline fallbacks (its `deadline_misses` counts only commands
+    # put on the bus after their deadline, which these are not: they go out at it)
+    assert daemon["fallbacks"].get("deadline", 0) >= len(slow) + 1, daemon["fallbacks"]
     assert aud.summary["unanswered_states"] == 0
 
 
 # -- watchdogs: corrupted, stale, out-of-range, foreign frames, stopped stream -------------------
-@uml_daemon_lag
 def test_watchdogs_through_the_fault_injector(rig, vcan1):
     # fault windows are relative to the proxy's start, which comes after the plant's first state
     sched = {"seed": 3, "faults": [
@@ -343,9 +377,11 @@ def test_watchdogs_through_the_fault_injector(rig, vcan1):
     assert faults, daemon
     assert daemon["unknown_frames"] > 50
     assert daemon["own_id_frames"] >= 1 and daemon["mode"] == "FAULT"
-    # latched: nothing active after the foreign command id, to the end of the run
-    tail = [r for r in aud.records if r.mode][-100:]
-    assert tail and not any(r.mode == "ACTIVE" for r in tail), {r.mode for r in tail}
+    # latched: from the first FAULT_LATCHED command on, nothing active to the end of the run
+    modes = [r.mode for r in aud.records if r.mode]
+    assert "FAULT_LATCHED" in modes, set(modes)
+    after = modes[modes.index("FAULT_LATCHED"):]
+    assert len(after) > 100 and "ACTIVE" not in after, set(after)
     assert set(aud.summary["fallbacks"]) & {"bad_input", "stale_input", "recovering"}
     inj = json.loads((rig.tmp / "faults.json").read_text())
     assert all(f["applied"] > 0 for f in inj["faults"]), inj
@@ -407,7 +443,6 @@ def test_sigkill_of_the_daemon_plant_falls_back_within_its_timeout(rig):
     assert all(m == DamperMode.FAILSAFE_TIMEOUT for t, m in st if t > first_fs)
 
 
-@uml_daemon_lag
 def test_sigstop_then_sigcont_fails_safe_and_recovers(rig):
     d = rig.start_daemon("skyhook")
     rig.start_recorder()
@@ -417,17 +452,15 @@ def test_sigstop_then_sigcont_fails_safe_and_recovers(rig):
     d.send_signal(signal.SIGSTOP)
     time.sleep(0.4)
     d.send_signal(signal.SIGCONT)
+    t_cont = time.time()
     plant = rig.finish_plant(p, 4.5)
     aud, daemon = finish(rig)
     applied_never_active(plant)
     assert aud.summary["non_passive"] == 0, f"{aud.summary['violations']}{_env(plant)}"
     assert plant["actuation"].get("failsafe", 0) >= 40  # >= 0.2 s of the 0.4 s stop
-    t_end = aud.state_times[-1]
-    tail = [r for r in aud.records if r.state_n is not None and r.t_bus > t_end - 1.0]
-    assert tail and all(r.mode in ("ACTIVE", "FALLBACK_DEADLINE_MISS") for r in tail[-50:])
+    assert_recovered(aud, t_cont)
 
 
-@uml_daemon_lag
 def test_restart_of_the_daemon_mid_run_recovers(rig):
     d = rig.start_daemon("skyhook")
     rig.start_recorder()
@@ -445,13 +478,7 @@ def test_restart_of_the_daemon_mid_run_recovers(rig):
     assert aud.summary["non_passive"] == 0, f"{aud.summary['violations']}{_env(plant)}"
     after = [r for r in aud.records if r.state_n is not None and r.t_bus > t_restart]
     assert len(after) > 200, "the restarted daemon answered too few states"
-    t_end = aud.state_times[-1]
-    last = [r for r in after if r.t_bus > t_end - 1.0]
-    # the restarted daemon drives the dampers again; a cycle it reached late is answered with
-    # the passive FALLBACK_DEADLINE_MISS (a skipped state's answer), the machine's doing
-    assert last and all(r.mode in ("ACTIVE", "FALLBACK_DEADLINE_MISS") for r in last[-50:]), \
-        {r.mode for r in last}
-    assert sum(r.mode == "ACTIVE" for r in last[-50:]) >= 40, {r.mode for r in last}
+    assert_recovered(aud, t_restart)
     assert plant["actuation"].get("failsafe", 0) > 0 and plant["actuation"]["on_time"] > 500
 
 
