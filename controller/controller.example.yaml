@@ -31,6 +31,10 @@ controller:  # the control law, built once in the solver process
   # the loop thread: no IPC; only constant, passive); auto = thread for constant, mpc-c,
   # passive, else process
   executor: process
+  # how the solver process is started (executor process): forkserver forks it from a server
+  # started once with the controller's modules imported, so a restart after a solver crash skips
+  # the imports (docs/daemon.md); spawn starts a fresh interpreter each time
+  worker_start: forkserver
 
 timing:  # cycle, deadline and solver-process supervision
   period: 0.005                   # s, state period Ts

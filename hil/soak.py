@@ -449,20 +449,46 @@ def children(pid: int) -> list[int]:
         return []
 
 
-def is_spawned_worker(pid: int) -> bool:
-    """Whether the process was started by multiprocessing's spawn (the daemon's solver,
-    controller.daemon.worker.SolverWorker); False for a zombie (no command line) or a gone one."""
+def _cmdline(pid: int) -> bytes:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
-            cmd = f.read()
+            return f.read()
     except OSError:
-        return False
+        return b""
+
+
+def is_spawned_worker(pid: int) -> bool:
+    """Whether the process was started by multiprocessing's spawn (the daemon's solver with
+    ``controller.worker_start: spawn``); False for a zombie (no command line) or a gone one."""
+    cmd = _cmdline(pid)
     return b"spawn_main" in cmd and b"--multiprocessing-fork" in cmd
 
 
+def is_forkserver(pid: int) -> bool:
+    """Whether the process runs a multiprocessing forkserver's command line
+    (``controller.worker_start: forkserver``, the default). A daemon's child that does is its
+    forkserver; the forkserver's children (forked, no exec: the same command line) are the
+    daemon's solver processes."""
+    return b"multiprocessing.forkserver" in _cmdline(pid)
+
+
+def solver_pids(daemon_pid: int) -> list[int]:
+    """The daemon's solver processes: its spawned children, or the children of its
+    forkserver (controller.daemon.worker.SolverWorker), oldest first."""
+    out = []
+    for c in children(daemon_pid):
+        if is_spawned_worker(c):
+            out.append(c)
+        elif is_forkserver(c):
+            out.extend(g for g in children(c) if _cmdline(g))
+    return out
+
+
 def solver_pid(daemon_pid: int) -> int | None:
-    """The daemon's solver process (its spawned child), None if none is running."""
-    return next((c for c in children(daemon_pid) if is_spawned_worker(c)), None)
+    """The daemon's running solver process, None if none is running (the newest, if a killed
+    one is not reaped yet: a zombie has no command line and is not listed)."""
+    pids = solver_pids(daemon_pid)
+    return pids[-1] if pids else None
 
 
 class SolverKiller:
@@ -540,19 +566,26 @@ class MemorySampler:
         for name, pid in list(self.pids.items()):
             row[name] = rss_kb(pid)
             self._cpu(name, cpu_s(pid))
-            for c in children(pid):
-                label = self._labels.get(c) or self._label(name, c)
+            kids: list[tuple[int, str | None]] = [(c, None) for c in children(pid)]
+            for c, role in kids:
+                if role is None and is_forkserver(c):  # its children are the solvers
+                    role = "forkserver"
+                    kids.extend((g, "solver") for g in children(c))
+                label = self._labels.get(c) or self._label(name, c, role)
                 row[label] = rss_kb(c)
                 self._cpu(label, cpu_s(c))
         self.samples.append(row)
 
-    def _label(self, parent: str, pid: int) -> str:
+    def _label(self, parent: str, pid: int, role: str | None = None) -> str:
         """Series name of a new child: ``parent.solver`` for the solver process, then
-        ``parent.solver.2``, ``.3`` ... for the ones a restart started; ``parent.childN`` for
-        any other child (e.g. multiprocessing's resource tracker). Each is its own series with
-        its own warm-up (memory_report), so a fresh solver is not read as growth."""
+        ``parent.solver.2``, ``.3`` ... for the ones a restart started; ``parent.forkserver``
+        for the forkserver they are forked from; ``parent.childN`` for any other child (e.g.
+        multiprocessing's resource tracker). Each is its own series with its own warm-up
+        (memory_report), so a fresh solver is not read as growth."""
         taken = [v for v in self._labels.values() if v.startswith(parent + ".")]
-        if is_spawned_worker(pid):
+        if role == "forkserver":
+            label = f"{parent}.forkserver"
+        elif role == "solver" or is_spawned_worker(pid):
             k = sum(v.startswith(f"{parent}.solver") for v in taken)
             label = f"{parent}.solver" + (f".{k + 1}" if k else "")
         else:

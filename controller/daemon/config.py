@@ -76,6 +76,12 @@ class ControllerSection:
                            "thread: no IPC; only " + ", ".join(sorted(INLINE_CONTROLLERS))
                        + "); auto = thread for "
                            + ", ".join(sorted(THREAD_SAFE_CONTROLLERS)) + ", else process")
+    worker_start: str = _f("forkserver", kind="str", choices=("forkserver", "spawn"),
+                           doc="how the solver process is started (executor process): "
+                               "forkserver forks it from a server started once with the "
+                               "controller's modules imported, so a restart after a solver "
+                               "crash skips the imports (docs/daemon.md); spawn starts a fresh "
+                               "interpreter each time")
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,8 @@ def worker_spec(cfg):
                       injection=inj, cpu_affinity=cfg.realtime.worker_cpu_affinity or None,
                       sched_priority=(max(cfg.realtime.priority - 1, 1)
                                       if cfg.realtime.sched_fifo else None),
-                      busy_poll=cfg.realtime.busy_poll, period=cfg.timing.period)
+                      busy_poll=cfg.realtime.busy_poll, period=cfg.timing.period,
+                      start_method=cfg.controller.worker_start)
 
 
 def timing_mismatch(cfg, info: dict) -> str:

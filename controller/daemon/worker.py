@@ -73,6 +73,16 @@ class WorkerSpec:
     warmup_cycles: int = 50
     busy_poll: float = 0.0  # s: spin this long either side of the next expected request
     period: float = 0.005  # s between requests (the state period)
+    start_method: str = "forkserver"  # multiprocessing start method of the solver process
+
+
+# Imported once by the forkserver (``start_method`` forkserver), so that a solver process forked
+# from it, the first one and every restart, only builds its controller: the modules of every
+# registered controller (a missing optional one is skipped by multiprocessing).
+FORKSERVER_PRELOAD = ("numpy", "scipy.linalg", "scipy.sparse", "osqp", "plant.params",
+                      "controller.daemon.worker", "controller.registry",
+                      "controller.baselines", "controller.mpc",
+                      "controller.codegen.ctypes_controller")
 
 
 @dataclass
@@ -260,9 +270,14 @@ class SolverWorker:
 
     kind = "process"
 
-    def __init__(self, spec: WorkerSpec, start_method: str = "spawn") -> None:
+    def __init__(self, spec: WorkerSpec, start_method: str | None = None) -> None:
         self.spec = spec
-        self._ctx: Any = mp.get_context(start_method)
+        method = start_method or spec.start_method
+        self._ctx: Any = mp.get_context(method)
+        if method == "forkserver":
+            # (the forkserver is one per daemon process: it starts with the first solver and
+            # imports these then; a factory's own module is imported by the solver itself)
+            self._ctx.set_forkserver_preload(list(FORKSERVER_PRELOAD))
         self._proc: Any = None
         self._conn: Any = None
         self.ready = False

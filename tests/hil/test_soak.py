@@ -89,26 +89,30 @@ def test_solver_ready_maps_each_kill_to_the_solver_its_restart_started():
     assert S.solver_ready(rep) == {}
 
 
-def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_children():
+@pytest.mark.parametrize("method", ["spawn", "forkserver"])
+def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_children(method):
     import multiprocessing as mp
 
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context(method)
     procs = [ctx.Process(target=_sleeper, daemon=True) for _ in range(2)]
     m = S.MemorySampler({"me": os.getpid()}, 10.0)
     try:
         procs[0].start()
-        _wait_spawned(procs[0].pid)
+        _wait_solver(procs[0].pid)
         m.sample()
         procs[0].kill()
         procs[0].join(10)
         procs[1].start()
-        _wait_spawned(procs[1].pid)
+        _wait_solver(procs[1].pid)
         m.sample()
         names = {k for row in m.samples for k in row if k.startswith("me.")}
-        # besides the two solvers: `other` and multiprocessing's resource tracker, as childN
+        # besides the two solvers: `other` and multiprocessing's resource tracker, as childN,
+        # and the forkserver the solvers are forked from (forkserver only)
         assert {"me.solver", "me.solver.2", "me.child0"} <= names, names
-        assert all(n.startswith("me.child") for n in names - {"me.solver", "me.solver.2"})
+        assert ("me.forkserver" in names) is (method == "forkserver"), names
+        assert all(n.startswith("me.child") for n in
+                   names - {"me.solver", "me.solver.2", "me.forkserver"})
         assert m.samples[-1]["me.solver.2"] > 0 and m.samples[0]["me.solver"] > 0
     finally:
         other.kill()
@@ -118,11 +122,12 @@ def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_child
                 p.kill()
 
 
-def _wait_spawned(pid: int) -> None:
+def _wait_solver(pid: int) -> None:
+    """Until the process is seen as a solver of ours (its spawn or fork is done)."""
     t_end = time.monotonic() + 20
-    while not S.is_spawned_worker(pid) and time.monotonic() < t_end:
+    while pid not in S.solver_pids(os.getpid()) and time.monotonic() < t_end:
         time.sleep(0.02)
-    assert S.is_spawned_worker(pid)
+    assert pid in S.solver_pids(os.getpid())
 
 
 def _rep(**audit):
@@ -373,14 +378,16 @@ def _sleeper() -> None:
     time.sleep(60)
 
 
-def test_solver_killer_finds_and_kills_the_spawned_child_only(tmp_path):
-    """solver_pid picks the multiprocessing-spawn child (the daemon's SolverWorker starts its
-    solver that way), not any other child; SolverKiller kills it on schedule and reports a
-    kill that found no solver as such."""
+@pytest.mark.parametrize("method", ["spawn", "forkserver"])
+def test_solver_killer_finds_and_kills_the_solver_only(tmp_path, method):
+    """solver_pid picks the multiprocessing-spawn child or the forkserver's child (the
+    daemon's SolverWorker starts its solver one of these ways, controller.worker_start), not
+    any other process; SolverKiller kills it on schedule and reports a kill that found no
+    solver as such."""
     import multiprocessing as mp
 
     other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    p = mp.get_context("spawn").Process(target=_sleeper, daemon=True)
+    p = mp.get_context(method).Process(target=_sleeper, daemon=True)
     p.start()
     try:
         t_end = time.monotonic() + 20
