@@ -107,10 +107,13 @@ def test_memory_sampler_names_the_solver_and_its_restarts_apart_from_other_child
         _wait_solver(procs[1].pid)
         m.sample()
         names = {k for row in m.samples for k in row if k.startswith("me.")}
-        # besides the two solvers: `other` and multiprocessing's resource tracker, as childN,
-        # and the forkserver the solvers are forked from (forkserver only)
-        assert {"me.solver", "me.solver.2", "me.child0"} <= names, names
-        assert ("me.forkserver" in names) is (method == "forkserver"), names
+        # the two solvers by pid (a restart's is .2); besides them: `other` and
+        # multiprocessing's resource tracker as childN, and the forkserver the solvers are
+        # forked from (also in a spawn run when an earlier test of this process started one)
+        assert m._labels[procs[0].pid] == "me.solver", m._labels
+        assert m._labels[procs[1].pid] == "me.solver.2", m._labels
+        assert "me.child0" in names, names
+        assert method == "spawn" or "me.forkserver" in names, names
         assert all(n.startswith("me.child") for n in
                    names - {"me.solver", "me.solver.2", "me.forkserver"})
         assert m.samples[-1]["me.solver.2"] > 0 and m.samples[0]["me.solver"] > 0
