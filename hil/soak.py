@@ -837,8 +837,9 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
 def solver_ready(rep: dict[str, Any]) -> dict[str, float]:
     """Memory series of the solver processes the soak's kills started (``daemon.solver.2``
     for the first kill's restart, ...) -> t_s when MPC answered again (the kill's t_s +
-    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 3.9-21.9 s
-    measured), which is start-up, not growth. Only when every restart was a kill's."""
+    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 1.6-1.9 s
+    forked from the forkserver, 3.9-21.9 s spawned), which is start-up, not growth. Only when
+    every restart was a kill's."""
     kills = [k for k in (rep.get("solver_kills") or {}).get("at", []) if k["pid"] is not None]
     if not kills or int((rep.get("daemon") or {}).get("worker_restarts") or 0) != len(kills):
         return {}

@@ -534,8 +534,9 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
     require_vcan("vcan0")
     log = tmp_path / "kill.log"
     ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
-    # UML: a restarted solver process builds its controller for several seconds of CPU
-    # (3.9-21.9 s measured in UML soaks): each kill gets 15 s for MPC to come back
+    # UML: MPC came back 1.6-1.9 s after a kill with the forkserver (controller.worker_start,
+    # 2026-12-13 11:05), 3.9-21.9 s when each restart spawned a fresh interpreter: each kill
+    # gets 15 s for MPC to come back
     r = subprocess.run(CLI + ["soak", "--duration", "55s", "--warmup", "5s", "--controller",
                               ctrl, "--kill-solver-every", "15s", "--log", str(log), "--json"],
                        capture_output=True, text=True, timeout=900)
