@@ -318,16 +318,18 @@ def test_higher_priority_flood_is_counted_and_every_state_still_answered():
 
 
 def test_command_id_from_another_sender_latches_the_daemon_fault():
-    run = run_fault_rig([Fault("inject", side="b", payload="replay", start=0.5, period=0.05)])
+    run = run_fault_rig([Fault("inject", side="b", payload="replay", start=0.2, period=0.05)])
     _no_active(run)
     assert run.daemon["own_id_frames"] > 0
     assert run.daemon["mode"] == "FAULT"
     # latched: from the first FAULT_LATCHED command on, every command is one (until the
-    # goodbye frame), for most of the run (how many depends on the machine's speed)
+    # goodbye frame). How many there are depends on how fast the lockstep run goes against the
+    # injector's wall-clock start (47 of 400 with a loaded host once, when it began at 0.5 s):
+    # at least 20 (0.1 s of cycles) shows that it held, the set above that it held to the end
     modes = [r.mode for r in run.audit.records if r.mode is not None]
     first = modes.index("FAULT_LATCHED")
     assert set(modes[first:]) <= {"FAULT_LATCHED", "SHUTDOWN"}, sorted(set(modes[first:]))
-    assert modes[first:].count("FAULT_LATCHED") > 50
+    assert modes[first:].count("FAULT_LATCHED") >= 20
 
 
 def test_injected_command_frames_on_the_plant_side_are_never_applied():
