@@ -341,9 +341,13 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
         assert r.mode == "FALLBACK_DEADLINE_MISS", (n, r.mode)
         assert r.latency <= DEADLINE + UML_TOL, (n, r.latency)
     # MPC (here: skyhook) resumes on the next cycle after a slow one, a few after the block
+    # (states that queued behind it arrive stale: the watchdog then wants recover_cycles = 20
+    # good ones; a UML stall in those restarts the count: 47 cycles once with a second UML busy
+    # on the host, 2026-12-13 12:33): ACTIVE again within 0.75 s
     for n in (302, 451):
         assert by_state[n].mode in ("ACTIVE", "FALLBACK_DEADLINE_MISS"), by_state[n].mode
-    assert any(by_state[n].mode == "ACTIVE" for n in range(block + 1, block + 40))
+    assert any(by_state[n].mode == "ACTIVE" for n in range(block + 1, block + 150)), \
+        [by_state[n].mode for n in range(block + 1, block + 150) if n in by_state]
     # the daemon counts them as deadline fallbacks (its `deadline_misses` counts only commands
     # put on the bus after their deadline, which these are not: they go out at it)
     assert daemon["fallbacks"].get("deadline", 0) >= len(slow) + 1, daemon["fallbacks"]
