@@ -345,7 +345,8 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
         assert r.latency <= DEADLINE + UML_TOL, (n, r.latency)
         # the injection bites only when the daemon solves, i.e. was ACTIVE one cycle before
         # (a stall just before can leave it recovering: then that cycle's fallback says so)
-        if by_state[n - 1].mode == "ACTIVE":
+        prev = by_state.get(n - 1)
+        if prev is not None and prev.mode == "ACTIVE":
             assert r.mode == "FALLBACK_DEADLINE_MISS", (n, r.mode)
             asked += 1
     assert asked >= 1
