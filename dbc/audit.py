@@ -57,32 +57,72 @@ class AuditJoin:
 _JOINABLE = (E2EStatus.OK, E2EStatus.OK_SOME_LOST, E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE)
 
 
+class LogFrames:
+    """Check the frames of a log one by one (file order) and hand back what an audit joins:
+    ``feed(msg)`` -> a completed TruckStateFrame, a (DamperCommand, E2EStatus) pair, or None.
+
+    Every CRC-valid, in-range command is handed back whatever its counter says (a repeated or
+    out-of-sequence command is exactly what an audit must see), with that status. State and
+    other frames are checked and counted; ``stats()`` and ``e2e_errors()`` give the counts.
+    Memory is bounded (the receivers' per-message history), so a log of any length streams."""
+
+    def __init__(self, codec: Codec | None = None) -> None:
+        self.codec = codec or default_codec()
+        self._states = StateReceiver(self.codec)
+        self._others = FrameReceiver(self.codec)
+
+    def feed(self, msg: can.Message) -> TruckStateFrame | tuple[DamperCommand, E2EStatus] | None:
+        codec = self.codec
+        lay = codec.layout_for(msg.arbitration_id) if msg.is_extended_id else None
+        if lay is not None and lay.name == dbm.COMMAND_MESSAGE:
+            res = self._others.check(msg)
+            if res.status not in _JOINABLE or res.layout is None:
+                return None
+            vals = res.values if res.values is not None else codec.values(res.layout, msg.data)
+            if codec.range_error(res.layout, vals):
+                return None
+            return codec._command_from_values(vals, res.counter, res.timestamp), res.status
+        if lay is not None and lay.name not in dbm.STATE_MESSAGES:
+            self._others.check(msg)
+            return None
+        return self._states.feed(msg)
+
+    def stats(self) -> dict[str, dict[str, int]]:
+        """Frames per DBC message name (or UNKNOWN) per E2E status."""
+        merged: dict[str, dict[str, int]] = {}
+        for rx in (self._states, self._others):
+            for name, cnt in rx.stats().items():
+                dst = merged.setdefault(name, {})
+                for k, v in cnt.items():
+                    dst[k] = dst.get(k, 0) + v
+        return merged
+
+    def e2e_errors(self) -> dict[str, int]:
+        """Frames per E2E status other than OK, over all messages."""
+        errs: dict[str, int] = {}
+        for cnt in self.stats().values():
+            for k, v in cnt.items():
+                if k != E2EStatus.OK.value:
+                    errs[k] = errs.get(k, 0) + v
+        return errs
+
+
 def join_commands_to_states(messages: Iterable[can.Message], codec: Codec | None = None,
                             max_age: float = 10 * dbm.CYCLE) -> AuditJoin:
     """Check every frame, assemble states, and join each valid command to its state.
 
     The last state of the log is not counted as unanswered if the log ends before its command
     could have arrived (within max_age of the end)."""
-    codec = codec or default_codec()
-    states = StateReceiver(codec)
-    others = FrameReceiver(codec)
+    frames = LogFrames(codec)
     out = AuditJoin()
     latest: dict[int, int] = {}  # seq -> index of the latest completed state with that seq
     answered: set[int] = set()
     last_ts = 0.0
     for msg in messages:
         last_ts = max(last_ts, float(msg.timestamp or 0.0))
-        lay = codec.layout_for(msg.arbitration_id) if msg.is_extended_id else None
-        if lay is not None and lay.name == dbm.COMMAND_MESSAGE:
-            res = others.check(msg)
-            # Join every CRC-valid, in-range command, whatever its counter says (a repeated or
-            # out-of-sequence command is exactly what an audit must see); its status is kept.
-            if res.status not in _JOINABLE or res.layout is None:
-                continue
-            vals = res.values if res.values is not None else codec.values(res.layout, msg.data)
-            if codec.range_error(res.layout, vals):
-                continue
-            cmd = codec._command_from_values(vals, res.counter, res.timestamp)
+        got = frames.feed(msg)
+        if isinstance(got, tuple):
+            cmd, status = got
             idx = latest.get(cmd.seq)
             st = out.states[idx] if idx is not None else None
             if st is not None and not (0.0 <= cmd.timestamp - st.timestamp <= max_age):
@@ -91,29 +131,14 @@ def join_commands_to_states(messages: Iterable[can.Message], codec: Codec | None
             if idx is not None:
                 answered.add(idx)
             out.matches.append(CommandMatch(cmd, st, idx, None if st is None else
-                                            cmd.timestamp - st.timestamp, dup, res.status))
-        elif lay is not None and lay.name not in dbm.STATE_MESSAGES:
-            others.check(msg)
-        else:
-            st = states.feed(msg)
-            if st is not None:
-                out.states.append(st)
-                latest[st.seq] = len(out.states) - 1
+                                            cmd.timestamp - st.timestamp, dup, status))
+        elif got is not None:
+            out.states.append(got)
+            latest[got.seq] = len(out.states) - 1
     # A trailing state the log cut off before its answer is not "unanswered".
     while out.states and last_ts - out.states[-1].timestamp < max_age and (
             len(out.states) - 1) not in answered:
         out.states.pop()
-    merged: dict[str, dict[str, int]] = {}
-    for rx in (states, others):
-        for name, cnt in rx.stats().items():
-            dst = merged.setdefault(name, {})
-            for k, v in cnt.items():
-                dst[k] = dst.get(k, 0) + v
-    out.stats = merged
-    errs: dict[str, int] = {}
-    for cnt in merged.values():
-        for k, v in cnt.items():
-            if k != E2EStatus.OK.value:
-                errs[k] = errs.get(k, 0) + v
-    out.e2e_errors = errs
+    out.stats = frames.stats()
+    out.e2e_errors = frames.e2e_errors()
     return out

@@ -33,8 +33,10 @@ without a command, like any other).
 from __future__ import annotations
 
 import bisect
-from collections import Counter
-from collections.abc import Iterable, Sequence
+import math
+from array import array
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +45,7 @@ import can
 import numpy as np
 
 from dbc import database as dbm
-from dbc.audit import join_commands_to_states
+from dbc.audit import LogFrames
 from dbc.codec import SEQ_MODULUS, Codec, CommandMode, default_codec
 from dbc.e2e import E2EStatus
 from plant.damper_region import PassivityRegion
@@ -99,65 +101,196 @@ def _is_answer(r: Any) -> bool:
     return bool(r.mode) and r.mode not in FAILSAFE_REQUEST
 
 
+class ExactDurations:
+    """Every duration (s) in a compact array: exact percentiles (``percentiles_ms``), 8 bytes
+    per sample. For logs that fit in memory; ``DurationHistogram`` for hours-long runs."""
+
+    def __init__(self) -> None:
+        self.values = array("d")
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+
+    def summary(self) -> dict[str, float | int | None]:
+        return percentiles_ms(np.frombuffer(self.values, dtype=float) if self.values else [])
+
+
+class DurationHistogram:
+    """Durations (s) in fixed 10 us bins up to ``top`` s (beyond: the last bin), with the exact
+    count and maximum: the percentiles of an hours-long run in fixed memory (a list of every
+    sample grew 16 bytes per answer, ~0.2 MB per minute: the plant's creep in a 30-min soak).
+    Percentiles are bin centres: within 5 us of the samples' (numpy's) percentiles."""
+
+    def __init__(self, top: float = 2.0, step: float = 1e-5) -> None:
+        self.step = step
+        self.counts = np.zeros(int(round(top / step)) + 1, dtype=np.int64)
+        self.counts.fill(0)  # touch the pages now: RSS does not creep while it fills
+        self.n = 0
+        self.max = -math.inf
+
+    def add(self, value: float) -> None:
+        if not math.isfinite(value):
+            return
+        i = int(value / self.step) if value > 0.0 else 0
+        self.counts[min(i, self.counts.size - 1)] += 1
+        self.n += 1
+        if value > self.max:
+            self.max = value
+
+    def summary(self) -> dict[str, float | int | None]:
+        """{n, p50, p99, p999, max} in ms, as ``percentiles_ms`` (numpy's linear rule: the
+        q-quantile interpolates the samples of rank floor and ceil of q (n - 1), each read
+        as its bin's centre, capped at the maximum)."""
+        out: dict[str, float | int | None] = {"n": self.n}
+        cum = np.cumsum(self.counts)
+        for key, q in PERCENTILES:
+            if not self.n:
+                out[key] = None
+                continue
+            h = q / 100.0 * (self.n - 1)
+            ranks = np.array([math.floor(h), math.ceil(h)], dtype=float) + 1.0
+            bins = np.searchsorted(cum, ranks, side="left")
+            lo, hi = np.minimum((bins + 0.5) * self.step, self.max)
+            out[key] = float(lo + (h - math.floor(h)) * (hi - lo)) * 1e3
+        out["max"] = self.max * 1e3 if self.n else None
+        return out
+
+
+class Periods:
+    """Intervals between answer times (s). Exact: every time kept, sorted at the end (the
+    answers may leave the audit slightly out of bus-time order); histogram: the running
+    interval to the previous time (a time before it is skipped)."""
+
+    def __init__(self, exact: bool = True) -> None:
+        self.exact = exact
+        self._times = array("d")
+        self._hist = None if exact else DurationHistogram(top=10.0)
+        self._last: float | None = None
+
+    def add(self, t: float) -> None:
+        if self._hist is None:
+            self._times.append(t)
+            return
+        if self._last is not None and t >= self._last:
+            self._hist.add(t - self._last)
+        if self._last is None or t >= self._last:
+            self._last = t
+
+    def summary(self) -> dict[str, float | int | None]:
+        if self._hist is not None:
+            return self._hist.summary()
+        t = np.sort(np.frombuffer(self._times, dtype=float)) if self._times else np.zeros(0)
+        return percentiles_ms(np.diff(t))
+
+
+class RecordTally:
+    """The audit object's counts, accumulated one command record at a time (Record or the
+    plant node's CommandRecord: same attribute names), so a log of any length is summarised
+    in bounded memory (``exact=False``: latency and period in fixed histograms)."""
+
+    def __init__(self, tolerance: float, exact: bool = True, distinct: bool = False) -> None:
+        self.tol = float(tolerance)
+        self.usable = self.answers = self.matched = 0
+        self.unmatched = self.duplicates = self.ambiguous = self.out_of_order = 0
+        self.non_passive = 0
+        self.margin_min = math.inf
+        self.modes: Counter = Counter()
+        self.fallbacks: Counter = Counter()
+        self.e2e: Counter = Counter()
+        self.latency: ExactDurations | DurationHistogram = (
+            ExactDurations() if exact else DurationHistogram())
+        self.period = Periods(exact)
+        self.states: set[int] | None = set() if distinct else None
+
+    def add(self, r: Any) -> None:
+        if r.e2e != "OK":
+            self.e2e[r.e2e] += 1
+        if not r.mode:
+            return
+        self.usable += 1
+        self.modes[r.mode] += 1
+        if CommandMode[r.mode].is_fallback:
+            self.fallbacks[r.reason or r.mode.lower()] += 1
+        if not _is_answer(r):
+            return
+        self.answers += 1
+        if r.margin is not None:
+            self.margin_min = min(self.margin_min, r.margin)
+            self.non_passive += r.margin < -self.tol
+        self.duplicates += bool(r.duplicate)
+        ambiguous = bool(getattr(r, "ambiguous", False))
+        disorder = bool(getattr(r, "out_of_order", False))
+        self.ambiguous += ambiguous
+        self.out_of_order += disorder
+        if r.state_n is None:
+            self.unmatched += not ambiguous and not disorder
+        elif not r.duplicate:
+            self.matched += 1
+            if self.states is not None:
+                self.states.add(r.state_n)
+            if r.latency is not None:
+                self.latency.add(r.latency)
+            self.period.add(r.t_bus)
+
+    def summary(self, n_states: int, e2e_errors: dict[str, int] | None = None,
+                unanswered: int | None = None) -> dict[str, Any]:
+        """The audit object (module docstring). ``unanswered``: the states without an answer
+        (default: n_states - distinct matched states; needs ``distinct=True``)."""
+        if unanswered is None:
+            matched = len(self.states) if self.states is not None else self.matched
+            unanswered = max(n_states - matched, 0)
+        e2e = dict(self.e2e) if e2e_errors is None else e2e_errors
+        tol = self.tol
+        violations = []
+        if self.non_passive:
+            violations.append(f"{self.non_passive} non-passive command(s) (margin < -{tol:g} N)")
+        if self.unmatched:
+            violations.append(f"{self.unmatched} command(s) not matched to a state")
+        if self.duplicates:
+            violations.append(f"{self.duplicates} duplicated answer(s)")
+        if self.ambiguous:
+            violations.append(f"{self.ambiguous} answer(s) whose state the 4-bit sequence "
+                              "cannot tell (an alias or a burst)")
+        if self.out_of_order:
+            violations.append(f"{self.out_of_order} answer(s) to an older state than the "
+                              "answer before")
+        if unanswered:
+            violations.append(f"{unanswered} state(s) without an answer")
+        return {
+            "states": int(n_states), "commands": self.usable, "answers": self.answers,
+            "unmatched_commands": int(self.unmatched), "duplicates": int(self.duplicates),
+            "ambiguous_commands": int(self.ambiguous),
+            "out_of_order_commands": int(self.out_of_order),
+            "unanswered_states": int(unanswered), "non_passive": int(self.non_passive),
+            "margin_min_N": None if self.margin_min == math.inf else float(self.margin_min),
+            "tolerance_N": tol, "failsafe_frames": self.usable - self.answers,
+            "modes": dict(sorted(self.modes.items())),
+            "fallbacks": dict(sorted(self.fallbacks.items())),
+            "e2e_errors": dict(sorted(e2e.items())),
+            "latency_ms": self.latency.summary(), "period_ms": self.period.summary(),
+            "ok": not violations, "violations": violations,
+        }
+
+
 def summarize_records(records: Sequence[Any], n_states: int, tolerance: float,
                       e2e_errors: dict[str, int] | None = None,
                       unanswered: int | None = None) -> dict[str, Any]:
     """The audit object (module docstring) from per-command records (Record or the plant
     node's CommandRecord: same attribute names). ``unanswered`` overrides the count of states
     without an answer (default: n_states - distinct matched states)."""
-    usable = [r for r in records if r.mode]
-    answers = [r for r in usable if _is_answer(r)]
-    matched = [r for r in answers if r.state_n is not None and not r.duplicate]
-    unmatched = sum(r.state_n is None and not getattr(r, "ambiguous", False)
-                    and not getattr(r, "out_of_order", False) for r in answers)
-    dups = sum(r.duplicate for r in answers)
-    ambiguous = sum(bool(getattr(r, "ambiguous", False)) for r in answers)
-    disorder = sum(bool(getattr(r, "out_of_order", False)) for r in answers)
-    margins = np.array([r.margin for r in answers if r.margin is not None], dtype=float)
-    non_passive = int(np.sum(margins < -tolerance)) if margins.size else 0
-    if unanswered is None:
-        unanswered = max(n_states - len({r.state_n for r in matched}), 0)
-    modes = Counter(r.mode for r in usable)
-    fallbacks = Counter(r.reason or r.mode.lower() for r in usable
-                        if CommandMode[r.mode].is_fallback)
-    if e2e_errors is None:
-        e2e_errors = dict(Counter(r.e2e for r in records if r.e2e != "OK"))
-    lat = [r.latency for r in matched if r.latency is not None]
-    t_ans = np.sort(np.array([r.t_bus for r in matched], dtype=float))
-    violations = []
-    if non_passive:
-        violations.append(f"{non_passive} non-passive command(s) (margin < -{tolerance:g} N)")
-    if unmatched:
-        violations.append(f"{unmatched} command(s) not matched to a state")
-    if dups:
-        violations.append(f"{dups} duplicated answer(s)")
-    if ambiguous:
-        violations.append(f"{ambiguous} answer(s) whose state the 4-bit sequence cannot tell "
-                          "(an alias or a burst)")
-    if disorder:
-        violations.append(f"{disorder} answer(s) to an older state than the answer before")
-    if unanswered:
-        violations.append(f"{unanswered} state(s) without an answer")
-    return {
-        "states": int(n_states), "commands": len(usable), "answers": len(answers),
-        "unmatched_commands": int(unmatched), "duplicates": int(dups),
-        "ambiguous_commands": int(ambiguous), "out_of_order_commands": int(disorder),
-        "unanswered_states": int(unanswered), "non_passive": non_passive,
-        "margin_min_N": float(margins.min()) if margins.size else None,
-        "tolerance_N": float(tolerance), "failsafe_frames": len(usable) - len(answers),
-        "modes": dict(sorted(modes.items())), "fallbacks": dict(sorted(fallbacks.items())),
-        "e2e_errors": dict(sorted(e2e_errors.items())),
-        "latency_ms": percentiles_ms(lat), "period_ms": percentiles_ms(np.diff(t_ans)),
-        "ok": not violations, "violations": violations,
-    }
+    tally = RecordTally(tolerance, distinct=unanswered is None)
+    for r in records:
+        tally.add(r)
+    return tally.summary(n_states, e2e_errors, unanswered)
 
 
 @dataclass
 class AuditResult:
-    records: list[Record]
-    state_times: np.ndarray  # (n,) s, bus time of each completed state
+    records: list[Record]  # every command record, in file order (empty when not kept)
+    state_times: np.ndarray  # (n,) s, bus time of each completed state (empty when not kept)
     summary: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, dict[str, int]] = field(default_factory=dict)  # per message, per status
+    first_state_t: float | None = None  # s, bus time of the first completed state
 
 
 ALIAS_CYCLES = 14  # the daemon never answers a state older than this many periods
@@ -165,6 +298,8 @@ ALIAS_CYCLES = 14  # the daemon never answers a state older than this many perio
 CANDIDATES = 4  # states of one 4-bit sequence considered per command (newest and 3 older)
 _ORDER_COST = 10 ** 6  # an answer before an older one: the daemon answers in order, never
 _LATE_COST = 10  # an answer older than the alias window (the daemon promises never)
+STREAM_LAG_S = 2.0  # s: a streaming audit fixes the answer order's choices this far back
+REORDER_SLACK_S = 1.0  # s: a streaming audit takes a frame up to this far out of time order
 
 
 def _candidates(by_seq: dict[int, tuple[list[int], list[float]]], seq: int, t: float,
@@ -186,6 +321,317 @@ def _candidates(by_seq: dict[int, tuple[list[int], list[float]]], seq: int, t: f
     return out
 
 
+@dataclass(slots=True)
+class _Cell:
+    """A command record on its way through the streaming audit (file order)."""
+
+    rec: Record
+    done: bool = False
+
+
+@dataclass(slots=True)
+class _Answer:
+    """A command with candidate states, waiting for the answer order to be resolved."""
+
+    cell: _Cell
+    cands: list[int]  # state indices, newest first
+    ordered: bool  # in-sequence E2E counter: takes part in the order chain
+    choice: int | None = None  # index into cands, once the chain decided
+    nxt: int | None = None  # the state the next in-order answer was given
+
+
+class _Chain:
+    """The Viterbi pass of ``resolve_answers``, one command at a time, with the traceback
+    done on demand: ``decide(upto)`` fixes the choices of the first ``upto`` pending
+    commands from the best path so far (fixed-lag decoding). Fixing them only at the end
+    (``upto`` = all) is exactly ``resolve_answers``."""
+
+    def __init__(self, window: float) -> None:
+        self.window = window
+        self.t: deque[float] = deque()  # pending commands' bus times
+        self.cands: deque[list[int]] = deque()
+        self.back: deque[list[int]] = deque()  # per pending command: best predecessor per cand
+        self.cost: list[int] = []
+        self._prev_cands: list[int] | None = None
+
+    def add(self, t_cmd: float, cands: list[int],
+            t_state: Mapping[int, float] | Sequence[float]) -> None:
+        node = [(_LATE_COST if t_cmd - t_state[c] > self.window else 0) + k
+                for k, c in enumerate(cands)]
+        pc = self._prev_cands
+        bp: list[int] = []
+        if pc is None:
+            self.cost = node
+        else:
+            cost: list[int] = []
+            for k, c in enumerate(cands):
+                best, arg = None, 0
+                for kp, p in enumerate(pc):
+                    v = self.cost[kp] + (_ORDER_COST if c < p else 0)
+                    if best is None or v < best:
+                        best, arg = v, kp
+                cost.append(node[k] + (best or 0))
+                bp.append(arg)
+            self.cost = cost
+        self.t.append(t_cmd)
+        self.cands.append(cands)
+        self.back.append(bp)
+        self._prev_cands = cands
+
+    def decide(self, upto: int) -> list[int]:
+        """Choices (index into each command's candidates) of the first ``upto`` pending
+        commands, which leave the chain."""
+        n = len(self.t)
+        if not n or upto <= 0:
+            return []
+        k = min(range(len(self.cost)), key=self.cost.__getitem__)
+        picks = [0] * n
+        for m in range(n - 1, -1, -1):
+            picks[m] = k
+            if m:
+                k = self.back[m][k]
+        for _ in range(min(upto, n)):
+            self.t.popleft()
+            self.cands.popleft()
+            self.back.popleft()
+        return picks[:upto]
+
+
+class StreamAudit:
+    """The log audit, one frame at a time (file order), in bounded memory.
+
+    ``feed(msg)`` for every frame, then ``finish()`` -> AuditResult. The rules are those of
+    ``audit_messages`` (which is this class with every record kept and the answer order
+    resolved over the whole log). Streaming (``lag`` s, default STREAM_LAG_S): the answer
+    order's choices are fixed ``lag`` s behind the newest command, so only the last few
+    seconds of states and commands are held; ``keep_records=False`` keeps no record,
+    ``exact=False`` keeps latency and period in fixed 10 us histograms. ``on_record`` gets
+    every finished record in file order (a soak derives its own series from them).
+    Frames may be out of bus-time order by up to REORDER_SLACK_S (a command is attributed
+    once the log has passed it by that much)."""
+
+    def __init__(self, region: PassivityRegion | None = None, codec: Codec | None = None,
+                 max_age: float = ALIAS_CYCLES * dbm.CYCLE, tolerance: float | None = None,
+                 max_lag: float = 0.5, lag: float | None = STREAM_LAG_S,
+                 keep_records: bool = False, exact: bool = False,
+                 on_record: Callable[[Record], None] | None = None) -> None:
+        if region is None:
+            from plant.params import load_params
+
+            region = PassivityRegion.from_params(load_params().dampers)
+        self.region = region
+        self.codec = codec or Codec()
+        self.tol = force_tolerance(self.codec) if tolerance is None else float(tolerance)
+        self.max_age = float(max_age)
+        self.horizon = max(float(max_lag), self.max_age)
+        self.lag = None if lag is None else float(lag)
+        self.keep_records = keep_records
+        self.on_record = on_record
+        self.frames = LogFrames(self.codec)
+        self.tally = RecordTally(self.tol, exact=exact)
+        self.records: list[Record] = []
+        self.state_times = array("d")
+        self.last_ts = 0.0
+        self.first_state_t: float | None = None
+        # states in the window: index -> bus time, damper velocities; seq -> (indices, times)
+        self._n = 0
+        self._t: dict[int, float] = {}
+        self._v: dict[int, np.ndarray] = {}
+        self._by_seq: dict[int, tuple[list[int], list[float]]] = {}
+        self._pending: deque[tuple[_Cell, bool]] = deque()  # (command, in order), in the slack
+        self._answers: deque[_Answer] = deque()  # file order
+        self._out: deque[_Cell] = deque()  # every command, file order
+        self._chain = _Chain(self.max_age)
+        self._prev = -1  # state of the previous in-order answer
+        self._answered: set[int] = set()
+        self._final = 0  # states below this index are counted (answered or not)
+        self.unanswered = 0
+        self._runs = {"n": 0, "max": 0, "ge_15": 0}
+        self._run = 0
+        self._ready = 0  # states below this index are old enough to be counted
+        self._lo = 0  # states below this index are forgotten
+        self._undecided: deque[_Answer] = deque()  # in-order answers awaiting the chain
+        self._last_decided: _Answer | None = None
+        self._chain_done = False
+
+    # -- input ----------------------------------------------------------------------------
+    def feed(self, msg: can.Message) -> None:
+        """Take the next frame of the log (file order). Never raises on a bad frame: it is
+        counted by its E2E status (``stats``) and left out."""
+        self.last_ts = max(self.last_ts, float(msg.timestamp or 0.0))
+        got = self.frames.feed(msg)
+        if isinstance(got, tuple):
+            cmd, status = got
+            mode = CommandMode(cmd.mode)
+            rec = Record(t_bus=float(cmd.timestamp), e2e=status.value, mode=mode.name,
+                         reason=mode.reason, state_seq=int(cmd.seq),
+                         forces=np.asarray(cmd.forces, dtype=float))
+            cell = _Cell(rec, done=mode.name in FAILSAFE_REQUEST)
+            self._out.append(cell)
+            if not cell.done:
+                self._pending.append((cell, status in (E2EStatus.OK, E2EStatus.OK_SOME_LOST)))
+        elif got is not None:
+            i, t = self._n, float(got.timestamp)
+            self._n += 1
+            if self.first_state_t is None:
+                self.first_state_t = t
+            self._t[i] = t
+            self._v[i] = np.asarray(got.x, dtype=float)[DEFL_RATE]
+            entry = self._by_seq.setdefault(int(got.seq), ([], []))
+            entry[0].append(i)
+            entry[1].append(t)
+            if self.keep_records:
+                self.state_times.append(t)
+        self._advance(final=False)
+
+    def finish(self) -> AuditResult:
+        """Attribute what is left, count the states, and return the result."""
+        self._advance(final=True)
+        # A trailing state the log cut off before its answer could arrive is not unanswered.
+        n = self._n
+        while (n > self._final and (n - 1) not in self._answered
+               and self.last_ts - self._t[n - 1] < self.max_age):
+            n -= 1
+        self._count_states(n)
+        if self._run:
+            self._close_run()
+        summary = self.tally.summary(n, e2e_errors=self.frames.e2e_errors(),
+                                     unanswered=self.unanswered)
+        summary["unanswered_runs"] = dict(self._runs)
+        times = np.frombuffer(self.state_times, dtype=float)[:n] if self.state_times else \
+            np.zeros(0)
+        return AuditResult(records=self.records, state_times=np.array(times),
+                           summary=summary, stats=self.frames.stats(),
+                           first_state_t=self.first_state_t)
+
+    # -- the pipeline: pending -> answers (order chain) -> records -> state counts ---------
+    def _advance(self, final: bool) -> None:
+        limit = math.inf if final else self.last_ts - REORDER_SLACK_S
+        while self._pending and (final or self._pending[0][0].rec.t_bus < limit):
+            cell, ordered = self._pending.popleft()
+            rec = cell.rec
+            cands = _candidates(self._by_seq, int(rec.state_seq or 0), rec.t_bus,
+                                self.horizon)
+            if not cands:
+                cell.done = True  # no state of its sequence within the horizon: unmatched
+                continue
+            entry = _Answer(cell, cands, ordered)
+            self._answers.append(entry)
+            if ordered:
+                self._chain.add(rec.t_bus, cands, self._t)
+                self._undecided.append(entry)
+        self._decide(final)
+        while self._answers:
+            a = self._answers[0]
+            if a.ordered and (a.choice is None or (a.nxt is None and not self._chain_done)):
+                break
+            self._answers.popleft()
+            self._attribute(a.cell.rec, a.cands, a.ordered, a.choice or 0, a.nxt)
+            a.cell.done = True
+        while self._out and self._out[0].done:
+            rec = self._out.popleft().rec
+            self.tally.add(rec)
+            if self.on_record is not None:
+                self.on_record(rec)
+            if self.keep_records:
+                self.records.append(rec)
+        if not final:
+            front = min(self._answers[0].cell.rec.t_bus if self._answers else math.inf,
+                        self._pending[0][0].rec.t_bus if self._pending else math.inf,
+                        limit)
+            old = front - self.horizon - REORDER_SLACK_S
+            while self._ready < self._n and self._t[self._ready] < old:
+                self._ready += 1
+            if self._ready - self._final >= 256:
+                self._count_states(self._ready)
+                self._prune(self._ready)
+
+    def _decide(self, final: bool) -> None:
+        chain = self._chain
+        if final:
+            upto = len(chain.t)
+        elif self.lag is None or not chain.t or chain.t[-1] - chain.t[0] <= 2.0 * self.lag:
+            return
+        else:
+            cut = chain.t[-1] - self.lag
+            upto = bisect.bisect_left(chain.t, cut)
+        for k in chain.decide(upto):
+            entry = self._undecided.popleft()
+            entry.choice = k
+            if self._last_decided is not None:
+                self._last_decided.nxt = entry.cands[k]
+            self._last_decided = entry
+        if final:
+            self._chain_done = True
+
+    def _attribute(self, rec: Record, cands: list[int], ordered: bool, k: int,
+                   nxt: int | None) -> None:
+        """``audit_messages``'s rules for one answer (its docstring)."""
+        t_state = self._t
+        j = cands[k]
+        age = rec.t_bus - t_state[j]
+        if age > self.max_age:
+            if k:  # the newest state of its sequence is an alias: too late to tell
+                rec.ambiguous = True
+                self._prev = max(self._prev, j) if ordered else self._prev
+            return  # k == 0: no state of its sequence within max_age: unmatched
+        # the order bounds the states it may answer: after the previous answer's (a copy or
+        # a replay outside the order chain: not before it), not after the next answer's
+        hi = nxt if (ordered and nxt is not None) else math.inf
+        lo = self._prev if ordered else self._prev - 1
+        fits = [c for c in cands if rec.t_bus - t_state[c] <= self.max_age and lo < c <= hi]
+        if len(fits) > 1:
+            rec.ambiguous = True  # a burst: two states of this sequence fit
+            if ordered:
+                self._prev = max(self._prev, min(fits))  # it answers one of them
+            return
+        if ordered and j < self._prev:
+            rec.out_of_order = True
+            return
+        if ordered:
+            self._prev = j
+        rec.state_n, rec.latency = j, age
+        rec.v_state = self._v[j]
+        rec.margin = float(np.min(self.region.margin(rec.v_state, forces_of(rec))))
+        if j in self._answered:
+            rec.duplicate = True
+        else:
+            self._answered.add(j)
+
+    def _count_states(self, upto: int) -> None:
+        """States ``_final`` .. ``upto`` - 1 can get no more answers: count them."""
+        for i in range(self._final, upto):
+            if i in self._answered:
+                self._answered.discard(i)
+                if self._run:
+                    self._close_run()
+            else:
+                self.unanswered += 1
+                self._run += 1
+        self._final = max(self._final, upto)
+
+    def _close_run(self) -> None:
+        r = self._runs
+        r["n"] += 1
+        r["max"] = max(r["max"], self._run)
+        r["ge_15"] += self._run >= SEQ_MODULUS
+        self._run = 0
+
+    def _prune(self, upto: int) -> None:
+        """Forget the states below ``upto`` (counted, and older than any candidate left)."""
+        low = min((a.cands[-1] for a in self._answers), default=upto)
+        low = min(low, upto)
+        for i in range(self._lo, low):
+            self._t.pop(i, None)
+            self._v.pop(i, None)
+        self._lo = max(self._lo, low)
+        for idx, times in self._by_seq.values():
+            cut = bisect.bisect_left(idx, low)
+            if cut:
+                del idx[:cut]
+                del times[:cut]
+
+
 def resolve_answers(t_cmd: Sequence[float], cands: Sequence[Sequence[int]],
                     t_state: Sequence[float], window: float) -> list[int]:
     """Which candidate each command of one in-order chain answers (index into its list).
@@ -196,41 +642,20 @@ def resolve_answers(t_cmd: Sequence[float], cands: Sequence[Sequence[int]],
     the newest state with its 4-bit sequence is a *newer* state (the alias) and the order of
     the following answers shows it. Chosen: the assignment with (lexicographically) the fewest
     order inversions, then the fewest answers older than ``window``, then the newest states -
-    a Viterbi pass over the chain, at most CANDIDATES^2 steps per command."""
-    n = len(t_cmd)
-    if n == 0:
-        return []
-    prev_cost = [(_LATE_COST if t_cmd[0] - t_state[c] > window else 0) + k
-                 for k, c in enumerate(cands[0])]
-    back: list[list[int]] = [[]]
-    for m in range(1, n):
-        cur, pc = cands[m], cands[m - 1]
-        cost, bp = [], []
-        for k, c in enumerate(cur):
-            node = (_LATE_COST if t_cmd[m] - t_state[c] > window else 0) + k
-            best, arg = None, 0
-            for kp, p in enumerate(pc):
-                v = prev_cost[kp] + (_ORDER_COST if c < p else 0)
-                if best is None or v < best:
-                    best, arg = v, kp
-            cost.append(node + (best or 0))
-            bp.append(arg)
-        prev_cost = cost
-        back.append(bp)
-    k = min(range(len(prev_cost)), key=prev_cost.__getitem__)
-    out = [0] * n
-    for m in range(n - 1, -1, -1):
-        out[m] = k
-        if m:
-            k = back[m][k]
-    return out
+    a Viterbi pass over the chain (``_Chain``), at most CANDIDATES^2 steps per command."""
+    chain = _Chain(window)
+    for t, c in zip(t_cmd, cands, strict=True):
+        chain.add(float(t), list(c), t_state)
+    return chain.decide(len(t_cmd))
 
 
 def audit_messages(messages: Iterable[can.Message], region: PassivityRegion | None = None,
                    codec: Codec | None = None, max_age: float = ALIAS_CYCLES * dbm.CYCLE,
                    tolerance: float | None = None, max_lag: float = 0.5) -> AuditResult:
-    """Audit a sequence of frames (file order). region: the truck's damper passivity region
-    (default: the loaded truck's parameter file).
+    """Audit a sequence of frames (file order), every record kept, exact percentiles, the
+    answer order resolved over the whole log. region: the truck's damper passivity region
+    (default: the loaded truck's parameter file). ``StreamAudit`` is the same audit in
+    bounded memory, for logs of hours.
 
     Attribution. The daemon answers states in order and never one older than 14 periods
     (``max_age``, its config's guarantee) - it *skips* states it picked up too late. So a
@@ -251,114 +676,30 @@ def audit_messages(messages: Iterable[can.Message], region: PassivityRegion | No
     Only commands with an in-sequence E2E counter (OK, OK_SOME_LOST) take part in the order
     argument: a repeated or out-of-sequence frame (a copy, a replay) is matched to the newest
     state of its sequence and checked, but does not move the others."""
-    if region is None:
-        from plant.params import load_params
-
-        region = PassivityRegion.from_params(load_params().dampers)
-    codec = codec or Codec()
-    tol = force_tolerance(codec) if tolerance is None else float(tolerance)
-    msgs = list(messages)
-    last_ts = max((float(m.timestamp or 0.0) for m in msgs), default=0.0)
-    join = join_commands_to_states(msgs, codec, max_age)
-    states = join.states
-    t_state = [float(s.timestamp) for s in states]
-    by_seq: dict[int, tuple[list[int], list[float]]] = {}
-    for i, st in enumerate(states):
-        entry = by_seq.setdefault(int(st.seq), ([], []))
-        entry[0].append(i)
-        entry[1].append(t_state[i])
-    horizon = max(float(max_lag), float(max_age))
-    records: list[Record] = []
-    # (record, candidates, in the order chain) of every answer that has a candidate
-    answers: list[tuple[Record, list[int], bool]] = []
-    in_seq = (E2EStatus.OK, E2EStatus.OK_SOME_LOST)
-    for m in join.matches:
-        cmd = m.command
-        mode = CommandMode(cmd.mode)
-        forces = np.asarray(cmd.forces, dtype=float)
-        rec = Record(t_bus=float(cmd.timestamp), e2e=m.status.value, mode=mode.name,
-                     reason=mode.reason, state_seq=int(cmd.seq), forces=forces)
-        records.append(rec)
-        if mode.name in FAILSAFE_REQUEST:
-            continue
-        cands = _candidates(by_seq, int(cmd.seq), rec.t_bus, horizon)
-        if cands:
-            answers.append((rec, cands, m.status in in_seq))
-    chain = [a for a in answers if a[2]]
-    pick = resolve_answers([a[0].t_bus for a in chain], [a[1] for a in chain], t_state,
-                           max_age)
-    chosen: dict[int, int] = {id(a[0]): k for a, k in zip(chain, pick, strict=True)}
-    # record id -> state chosen by the next answer of the chain (bounds a burst's candidates)
-    nxt = {id(chain[i][0]): chain[i + 1][1][pick[i + 1]] for i in range(len(chain) - 1)}
-    answered: set[int] = set()
-    prev = -1  # state of the previous in-order answer
-    for rec, cands, ordered in answers:
-        k = chosen.get(id(rec), 0)
-        j = cands[k]
-        age = rec.t_bus - t_state[j]
-        if age > max_age:
-            if k:  # the newest state of its sequence is an alias: too late to tell
-                rec.ambiguous = True
-                prev = max(prev, j) if ordered else prev
-            continue  # k == 0: no state of its sequence within max_age: unmatched
-        # the order bounds the states it may answer: after the previous answer's (a copy or
-        # a replay outside the order chain: not before it), not after the next answer's
-        hi = nxt.get(id(rec), len(states)) if ordered else len(states)
-        lo = prev if ordered else prev - 1
-        fits = [c for c in cands if rec.t_bus - t_state[c] <= max_age and lo < c <= hi]
-        if len(fits) > 1:
-            rec.ambiguous = True  # a burst: two states of this sequence fit
-            if ordered:
-                prev = max(prev, min(fits))  # it answers one of them: at least the oldest
-            continue
-        if ordered and j < prev:
-            rec.out_of_order = True
-            continue
-        if ordered:
-            prev = j
-        rec.state_n, rec.latency = j, age
-        rec.v_state = np.asarray(states[j].x, dtype=float)[DEFL_RATE]
-        rec.margin = float(np.min(region.margin(rec.v_state, forces_of(rec))))
-        if j in answered:
-            rec.duplicate = True
-        else:
-            answered.add(j)
-    # A trailing state the log cut off before its answer could arrive is not unanswered.
-    n = len(states)
-    while n and (n - 1) not in answered and last_ts - states[n - 1].timestamp < max_age:
-        n -= 1
-    unanswered = sum(1 for i in range(n) if i not in answered)
-    summary = summarize_records(records, n, tol, e2e_errors=dict(join.e2e_errors),
-                                unanswered=unanswered)
-    summary["unanswered_runs"] = unanswered_runs([i in answered for i in range(n)])
-    return AuditResult(records=records, state_times=np.array(t_state[:n], dtype=float),
-                       summary=summary, stats=join.stats)
-
-
-def unanswered_runs(answered: Sequence[bool]) -> dict[str, int]:
-    """Runs of consecutive states without an answer: how many, the longest, and how many were
-    15 states or longer (a gap the 4-bit sequence alone cannot bridge)."""
-    runs: list[int] = []
-    run = 0
-    for a in answered:
-        if a:
-            if run:
-                runs.append(run)
-            run = 0
-        else:
-            run += 1
-    if run:
-        runs.append(run)
-    return {"n": len(runs), "max": max(runs, default=0),
-            "ge_15": sum(r >= SEQ_MODULUS for r in runs)}
+    audit = StreamAudit(region, codec, max_age=max_age, tolerance=tolerance, max_lag=max_lag,
+                        lag=None, keep_records=True, exact=True)
+    for msg in messages:
+        audit.feed(msg)
+    return audit.finish()
 
 
 def audit_log(path: str | Path, region: PassivityRegion | None = None,
               codec: Codec | None = None) -> AuditResult:
-    """Audit a bus log file (any python-can format, chosen by its suffix)."""
+    """Audit a bus log file (any python-can format, chosen by its suffix), every record
+    kept (``audit_messages``); ``stream_log`` for logs of hours."""
     from dbc.logs import read_messages
 
     return audit_messages(read_messages(path), region, codec)
+
+
+def stream_log(path: str | Path, audit: StreamAudit) -> AuditResult:
+    """Feed a bus log file through ``audit`` (a StreamAudit) frame by frame: the file is
+    read as it goes, nothing of it is held."""
+    from dbc.logs import read_messages
+
+    for msg in read_messages(path):
+        audit.feed(msg)
+    return audit.finish()
 
 
 # -- text and plots ---------------------------------------------------------------------------
@@ -398,19 +739,16 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def per_command_rows(records: Sequence[Any]) -> list[dict[str, Any]]:
-    """One plain dict per command (for CSV / JSON): state, latency, margin, mode, reason."""
-    rows = []
-    for r in records:
-        rows.append({
-            "t": r.t_bus, "e2e": r.e2e, "mode": r.mode, "reason": r.reason,
-            "state_seq": r.state_seq, "state": r.state_n,
-            "latency_ms": None if r.latency is None else 1e3 * r.latency,
-            "margin_N": r.margin, "duplicate": r.duplicate,
-            "forces_N": None if r.forces is None else [float(f) for f in r.forces],
-            "v_state_mps": None if r.v_state is None else [float(v) for v in r.v_state],
-        })
-    return rows
+def command_row(r: Any) -> dict[str, Any]:
+    """One command record as a plain dict (for CSV / JSON): state, latency, margin, mode."""
+    return {
+        "t": r.t_bus, "e2e": r.e2e, "mode": r.mode, "reason": r.reason,
+        "state_seq": r.state_seq, "state": r.state_n,
+        "latency_ms": None if r.latency is None else 1e3 * r.latency,
+        "margin_N": r.margin, "duplicate": r.duplicate,
+        "forces_N": None if r.forces is None else [float(f) for f in r.forces],
+        "v_state_mps": None if r.v_state is None else [float(v) for v in r.v_state],
+    }
 
 
 def save_audit_plots(records: Sequence[Any], region: PassivityRegion, outdir: str | Path,

@@ -127,136 +127,47 @@ def soak_segments(params, dt: float, segment: float = SEGMENT_S, n_roads: int = 
 
 
 # -- the plant, segment after segment -----------------------------------------------------------
-class DurationHistogram:
-    """Durations (s) in fixed 10 us bins up to ``top`` s (beyond: the last bin), with the exact
-    count and maximum: the percentiles of an hours-long run in fixed memory (a list of every
-    sample grew 16 bytes per answer, ~0.2 MB per minute: the plant's creep in a 30-min soak).
-    Percentiles are bin centres: within 5 us."""
+def _agg_class():
+    """_Agg, built on first use (hil.audit loads the DBC, numpy and the plant parameters)."""
+    from hil.audit import RecordTally, _is_answer
 
-    def __init__(self, top: float = 2.0, step: float = 1e-5) -> None:
-        self.step = step
-        self.counts = np.zeros(int(round(top / step)) + 1, dtype=np.int64)
-        self.counts.fill(0)  # touch the pages now: RSS does not creep while it fills
-        self.n = 0
-        self.max = -math.inf
+    class _Agg(RecordTally):
+        """Bounded-memory running audit of what the damper ECU received and applied: the
+        audit object's counts (RecordTally, latency and period in histograms) plus how the
+        damper applied each matched answer."""
 
-    def add(self, value: float) -> None:
-        if not math.isfinite(value):
-            return
-        i = int(value / self.step) if value > 0.0 else 0
-        self.counts[min(i, self.counts.size - 1)] += 1
-        self.n += 1
-        if value > self.max:
-            self.max = value
+        def __init__(self, tolerance: float) -> None:
+            super().__init__(tolerance, exact=False)
+            self.frames = 0
+            self.non_passive_applied = 0
+            self.applied: Counter = Counter()  # how -> count (on_time / late)
+            self.saturated = 0
+            self.margin_min_applied = math.inf
 
-    def summary(self) -> dict[str, float | int | None]:
-        """{n, p50, p99, p999, max} in ms, as hil.audit.percentiles_ms."""
-        from hil.audit import PERCENTILES
-
-        out: dict[str, float | int | None] = {"n": self.n}
-        cum = np.cumsum(self.counts)
-        for key, q in PERCENTILES:
-            if not self.n:
-                out[key] = None
-                continue
-            i = int(np.searchsorted(cum, q / 100.0 * self.n, side="left"))
-            out[key] = min((i + 0.5) * self.step, self.max) * 1e3
-        out["max"] = self.max * 1e3 if self.n else None
-        return out
-
-
-class _Agg:
-    """Bounded-memory running audit of what the damper ECU received and applied."""
-
-    def __init__(self, tolerance: float) -> None:
-        self.tol = tolerance
-        self.frames = 0
-        self.usable = 0
-        self.answers = 0
-        self.unmatched = 0
-        self.duplicates = 0
-        self.ambiguous = 0
-        self.out_of_order = 0
-        self.matched = 0
-        self.non_passive = 0
-        self.non_passive_applied = 0
-        self.applied: Counter = Counter()  # how -> count (on_time / late)
-        self.saturated = 0
-        self.margin_min = math.inf
-        self.margin_min_applied = math.inf
-        self.modes: Counter = Counter()
-        self.fallbacks: Counter = Counter()
-        self.e2e: Counter = Counter()
-        self.latency = DurationHistogram()
-        self.period = DurationHistogram(top=10.0)
-        self._t_last: float | None = None
-
-    def add(self, recs) -> None:
-        from dbc.codec import CommandMode
-        from hil.audit import FAILSAFE_REQUEST
-
-        for r in recs:
-            self.frames += 1
-            if r.e2e != "OK":
-                self.e2e[r.e2e] += 1
-            if not r.mode:
-                continue
-            self.usable += 1
-            self.modes[r.mode] += 1
-            if CommandMode[r.mode].is_fallback:
-                self.fallbacks[r.reason or r.mode.lower()] += 1
-            if r.mode in FAILSAFE_REQUEST:
-                continue
-            self.answers += 1
-            if r.state_n is None:
-                if r.ambiguous:
-                    self.ambiguous += 1
-                elif getattr(r, "out_of_order", False):
-                    self.out_of_order += 1
-                else:
-                    self.unmatched += 1
-                continue
-            if r.margin is not None:
-                self.margin_min = min(self.margin_min, r.margin)
-                if r.margin < -self.tol:
-                    self.non_passive += 1
-            if r.duplicate:
-                self.duplicates += 1
-                continue
-            self.matched += 1
-            if r.latency is not None:
-                self.latency.add(r.latency)
-            if self._t_last is not None and r.t_bus >= self._t_last:
-                self.period.add(r.t_bus - self._t_last)
-            self._t_last = r.t_bus
-            if r.applied:
+        def add_all(self, recs) -> None:
+            for r in recs:
+                self.frames += 1
+                self.add(r)
+                if not _is_answer(r) or r.state_n is None or r.duplicate or not r.applied:
+                    continue
                 self.applied[r.applied] += 1
                 if r.margin is not None:
                     self.margin_min_applied = min(self.margin_min_applied, r.margin)
-                    if r.margin < -self.tol:
-                        self.non_passive_applied += 1
-                if r.saturated:
-                    self.saturated += 1
+                    self.non_passive_applied += r.margin < -self.tol
+                self.saturated += bool(r.saturated)
 
-    def summary(self, states: int) -> dict[str, Any]:
+        def summary(self, n_states: int, e2e_errors=None, unanswered=None) -> dict[str, Any]:
+            out = super().summary(n_states, e2e_errors,
+                                  max(n_states - self.matched, 0) if unanswered is None
+                                  else unanswered)
+            out.update({
+                "command_frames": self.frames, "non_passive_applied": self.non_passive_applied,
+                "applied": dict(self.applied), "saturated_at_application": self.saturated,
+                "margin_min_applied_N": (None if self.margin_min_applied == math.inf
+                                         else self.margin_min_applied)})
+            return out
 
-        return {
-            "states": states, "command_frames": self.frames, "commands": self.usable,
-            "answers": self.answers, "unmatched_commands": self.unmatched,
-            "duplicates": self.duplicates, "ambiguous_commands": self.ambiguous,
-            "out_of_order_commands": self.out_of_order,
-            "unanswered_states": max(states - self.matched, 0),
-            "non_passive": self.non_passive, "non_passive_applied": self.non_passive_applied,
-            "applied": dict(self.applied), "saturated_at_application": self.saturated,
-            "margin_min_N": None if self.margin_min == math.inf else self.margin_min,
-            "margin_min_applied_N": (None if self.margin_min_applied == math.inf
-                                     else self.margin_min_applied),
-            "tolerance_N": self.tol, "modes": dict(sorted(self.modes.items())),
-            "fallbacks": dict(sorted(self.fallbacks.items())),
-            "e2e_errors": dict(sorted(self.e2e.items())),
-            "latency_ms": self.latency.summary(),
-            "period_ms": self.period.summary(),
-        }
+    return _Agg
 
 
 def _make_soak_plant_class():
@@ -295,7 +206,7 @@ def _make_soak_plant_class():
             cfg = self.cfg
             n_ctrl, delay = self.n_ctrl, self.delay_cycles
             realtime = cfg.clock == "realtime"
-            agg = _Agg(force_tolerance(self.codec))
+            agg = _agg_class()(force_tolerance(self.codec))
             how_total: Counter = Counter()
             n_total = int(round(duration / cfg.period))
             self._drain(None)
@@ -331,7 +242,7 @@ def _make_soak_plant_class():
                     self.on_instant(n, k, t_off + float(t_grid[k]), s)
                     if n % prune_every == 0:
                         how_total.update(self._how)
-                        agg.add(self.prune(self._n_next - 1 - keep))
+                        agg.add_all(self.prune(self._n_next - 1 - keep))
                     t_last[0] = self._t_exit or 0.0
 
                 raw = self.plant.simulate(exc, hook=hook, state0=state)
@@ -342,7 +253,7 @@ def _make_soak_plant_class():
                     break
             self._drain(time.monotonic() + (0.02 if realtime else 0.05))
             how_total.update(self._how)
-            agg.add(self.prune(self._n_next + 1))
+            agg.add_all(self.prune(self._n_next + 1))
             return {
                 "clock": cfg.clock, "states_sent": self._n_next, "segments": seg_i,
                 "wall_start": t_wall0, "wall_s": time.time() - t_wall0,
@@ -522,25 +433,89 @@ class SolverKiller:
                 "no_solver_running": len(self.kills) - len(done), "at": self.kills}
 
 
+@dataclass
+class _KillWindow:
+    """The commands between one solver kill and the next (SolverRecovery)."""
+
+    n: int = 0  # commands so far
+    fallbacks: int = 0  # FALLBACK_SOLVER_FAILURE so far
+    active: float | None = None  # bus s of the first ACTIVE but the window's first command
+    active_after_fallback: float | None = None  # of the first ACTIVE after a fallback
+
+
+class SolverRecovery:
+    """Per kill: how long MPC took to come back, from the log's command records one at a
+    time (bus-time order), in fixed memory. ``finish()`` writes into each kill (in place):
+
+    - ``resumed_after_s``: bus s from the kill to the first ACTIVE command after its first
+      FALLBACK_SOLVER_FAILURE, before the next kill (None: MPC did not resume in that window;
+      with no such fallback, the first ACTIVE but the window's first command);
+    - ``solver_failure_fallbacks``: the FALLBACK_SOLVER_FAILURE commands in that window.
+
+    An ACTIVE command right after the kill may be an answer solved before it: MPC is back
+    at the first ACTIVE after the first solver-failure fallback (the daemon saw it die)."""
+
+    def __init__(self, kills: list[dict[str, Any]]) -> None:
+        self.kills = kills  # SolverKiller.kills (with a pid), in time order
+        self._i = -1  # the window the last record fell in
+        self._win = [_KillWindow() for _ in kills]
+
+    def add(self, t: float, mode: str) -> None:
+        if not mode:
+            return
+        while self._i + 1 < len(self.kills) and t >= self.kills[self._i + 1]["wall"]:
+            self._i += 1
+        if self._i < 0:
+            return
+        w = self._win[self._i]
+        if mode == "FALLBACK_SOLVER_FAILURE":
+            w.fallbacks += 1
+        elif mode == "ACTIVE":
+            if w.n and w.active is None:
+                w.active = t
+            if w.fallbacks and w.active_after_fallback is None:
+                w.active_after_fallback = t
+        w.n += 1
+
+    def finish(self) -> None:
+        for k, w in zip(self.kills, self._win, strict=True):
+            t = w.active_after_fallback if w.fallbacks else w.active
+            k["resumed_after_s"] = None if t is None else round(float(t - k["wall"]), 3)
+            k["solver_failure_fallbacks"] = w.fallbacks
+
+
 def solver_recovery(records: list, kills: list[dict[str, Any]]) -> None:
-    """Per kill (in place): ``resumed_after_s``, bus s from the kill to the first ACTIVE command
-    after its first FALLBACK_SOLVER_FAILURE, before the next kill (None: MPC did not resume in
-    that window), and
-    ``solver_failure_fallbacks``, the FALLBACK_SOLVER_FAILURE commands in that window.
-    ``records``: the log audit's, in bus-time order; ``kills``: SolverKiller.kills."""
-    t = np.array([r.t_bus for r in records if r.mode], dtype=float)
-    modes = [r.mode for r in records if r.mode]
-    for i, k in enumerate(kills):
-        t_next = kills[i + 1]["wall"] if i + 1 < len(kills) else math.inf
-        lo, hi = np.searchsorted(t, [k["wall"], t_next])
-        window = modes[lo:hi]
-        # an ACTIVE command right after the kill may be an answer solved before it: MPC is back
-        # at the first ACTIVE after the first solver-failure fallback (the daemon saw it die)
-        fb = next((j for j, m in enumerate(window) if m == "FALLBACK_SOLVER_FAILURE"), 0)
-        active = next((j for j, m in enumerate(window) if m == "ACTIVE" and j > fb), None)
-        k["resumed_after_s"] = (None if active is None
-                                else round(float(t[lo + active] - k["wall"]), 3))
-        k["solver_failure_fallbacks"] = window.count("FALLBACK_SOLVER_FAILURE")
+    """SolverRecovery over a list of records (bus-time order), in place on ``kills``."""
+    rec = SolverRecovery(kills)
+    for r in records:
+        rec.add(r.t_bus, r.mode)
+    rec.finish()
+
+
+def _audit_soak_log(cfg: SoakConfig, log_path: Path, rep: dict[str, Any]):
+    """The soak's bus-log audit in bounded memory (hil.audit.StreamAudit): the audit, and
+    latency and period of the answers after the warm-up; fills in the solver kills'
+    recovery. The log of a 60-min soak has 4.4 M frames: holding a record per frame filled
+    UML's 3 GB (session 7)."""
+    from hil.audit import DurationHistogram, Periods, StreamAudit, stream_log
+
+    latency, period = DurationHistogram(), Periods(exact=False)
+    kills = [k for k in (rep.get("solver_kills") or {}).get("at", []) if k["pid"] is not None]
+    recovery = SolverRecovery(kills)
+
+    def on_record(r) -> None:
+        recovery.add(r.t_bus, r.mode)
+        first = audit.first_state_t
+        if (r.state_n is not None and not r.duplicate and first is not None
+                and r.t_bus >= first + cfg.warmup):
+            if r.latency is not None:
+                latency.add(r.latency)
+            period.add(r.t_bus)
+
+    audit = StreamAudit(on_record=on_record)
+    aud = stream_log(log_path, audit)
+    recovery.finish()
+    return aud, latency.summary(), period.summary()
 
 
 class MemorySampler:
@@ -790,14 +765,8 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
     if code not in (EXIT_OK, EXIT_VIOLATION):
         return code, rep
     say("auditing the bus log ...")
-    from hil.audit import audit_log, percentiles_ms
-
-    aud = audit_log(log_path)
+    aud, warm_latency, warm_period = _audit_soak_log(cfg, log_path, rep)
     s = aud.summary
-    first = float(aud.state_times[0]) if aud.state_times.size else 0.0
-    warm = [r for r in aud.records if r.state_n is not None and not r.duplicate
-            and r.t_bus >= first + cfg.warmup]
-    warm_t = np.sort(np.array([r.t_bus for r in warm]))
     rep.update({
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
         "duration_s": cfg.duration, "environment": env,
@@ -807,15 +776,12 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
         "frames": aud.stats,
         "timing_after_warmup": {
             "warmup_s": cfg.warmup,
-            "latency_ms": percentiles_ms([r.latency for r in warm if r.latency is not None]),
-            "period_ms": percentiles_ms(np.diff(warm_t)),
+            "latency_ms": warm_latency, "period_ms": warm_period,
             "source": ("bus timestamps of the log (kernel receive timestamps)"
                        if cfg.interface == "socketcan" else
-                       f"bus timestamps of the log ({cfg.interface}: python-can's receive time)")},
+                       f"bus timestamps of the log ({cfg.interface}: python-can's receive "
+                       "time)") + "; percentiles to 10 us bins (the audit streams the log)"},
     })
-    if rep.get("solver_kills"):
-        solver_recovery(aud.records, [k for k in rep["solver_kills"]["at"]
-                                      if k["pid"] is not None])
     d = rep.get("daemon") or {}
     rep["unanswered_by_cause"] = unanswered_causes(s, d)
     rep["alias_check"] = alias_check(d)

@@ -11,7 +11,7 @@ from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperCommand
 from dbc.logs import write_messages
 from dbc.traffic import simulated_traffic
-from hil.audit import audit_messages, percentiles_ms
+from hil.audit import DurationHistogram, audit_messages, percentiles_ms
 from hil.cli import main as cli_main
 
 
@@ -303,3 +303,196 @@ def test_an_answer_to_an_older_state_than_the_previous_is_out_of_order():
     assert s["unanswered_states"] == 1
     assert next(r for r in res.records if r.out_of_order).state_n is None
     assert t0  # (t0 documents the time base of the log)
+
+
+def test_duration_histogram_percentiles_match_numpy_in_fixed_memory():
+    """The streaming audits (the plant's, the soak's) keep latency and period in fixed 10 us
+    bins: percentiles within half a bin (5 us) of numpy's on the samples, also in a sparse
+    tail, exact count and max, and the same array however many samples."""
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.exponential(1.5e-3, 20000), [0.0, -1e-6, 0.75]])
+    h = DurationHistogram()
+    size = h.counts.nbytes
+    for v in x:
+        h.add(float(v))
+    s = h.summary()
+    assert s["n"] == x.size and s["max"] == pytest.approx(750.0)
+    for key, q in (("p50", 50), ("p99", 99), ("p999", 99.9)):
+        assert s[key] == pytest.approx(1e3 * np.percentile(x, q), abs=0.0051), key
+    sparse = DurationHistogram()
+    tail = np.concatenate([rng.normal(1e-3, 1e-4, 1197), [4e-3, 9e-3, 20e-3]])
+    for v in tail:
+        sparse.add(float(v))
+    for key, q in (("p50", 50), ("p99", 99), ("p999", 99.9)):
+        assert sparse.summary()[key] == pytest.approx(1e3 * np.percentile(tail, q),
+                                                      abs=0.0051), key
+    assert h.counts.nbytes == size and DurationHistogram().summary()["p50"] is None
+
+
+# -- the streaming audit (StreamAudit): the same verdicts in bounded memory ------------------
+def _long_log(n: int = 4000, t0: float = 1.7e9):
+    """n states (20 s) with every fault the attribution must resolve, spread over the log so
+    that the streaming audit fixes its choices and forgets states in between: three stalls
+    (answers 103 ms late in a rush, as in the stall test), two skips (stale states), answers
+    60 ms late, a burst, then a corrupted, a deleted and a copied command."""
+    stalls = (300, 1700, 3100)
+
+    def t_of(k):
+        if 2400 <= k < 2430:  # a burst: 1.6 ms apart
+            return t0 + 2400 * dbm.CYCLE + (k - 2400) * 1.6e-3
+        return t0 + k * dbm.CYCLE - (30 * (dbm.CYCLE - 1.6e-3) if k >= 2430 else 0.0)
+
+    def t_cmd(k, done):
+        for s in stalls:
+            if s <= k <= s + 20:
+                return t_of(s) + 16e-4 + 0.103 + (k - s) * 1e-4
+        if 1000 <= k < 1100:
+            return done + 0.060
+        return done + 6e-4
+
+    msgs, truth = synth(n, skip=set(range(900, 940)) | set(range(2000, 2003)), t_of=t_of,
+                        t_cmd=t_cmd, t0=t0)
+    idx = commands(msgs)  # edited from the end: the indices before stay valid
+    dup = msgs[idx[2600]]
+    msgs.insert(idx[2600] + 1, Codec().encode_command(
+        Codec().decode_command(dup), counter=(dup.data[1] & 0x0F), timestamp=dup.timestamp))
+    del msgs[idx[1500]]
+    msgs[idx[500]].data[0] ^= 0xFF
+    return msgs, truth
+
+
+def _same_record(a, b):
+    return (a.t_bus, a.mode, a.state_n, a.duplicate, a.ambiguous, a.out_of_order, a.e2e) == \
+        (b.t_bus, b.mode, b.state_n, b.duplicate, b.ambiguous, b.out_of_order, b.e2e) and \
+        (a.margin == b.margin) and (a.latency == b.latency)
+
+
+def test_streaming_audit_gives_the_whole_log_audit_record_for_record():
+    """StreamAudit (answer order fixed 2 s back, states forgotten after, histograms) on a 20 s
+    log with stalls, skips, late answers, a burst and corrupted / deleted / copied commands:
+    every record the same as the whole-log audit's, in the same order, every count the same,
+    and the percentiles within half a 10 us bin."""
+    from hil.audit import StreamAudit
+
+    msgs, truth = _long_log()
+    whole = audit_messages(msgs)
+    got = []
+    audit = StreamAudit(on_record=got.append)
+    for m in msgs:
+        audit.feed(m)
+    res = audit.finish()
+    assert audit._lo > 2500  # it forgot states as it went (the log has 4000)
+    assert not res.records and res.state_times.size == 0  # it kept none
+    assert len(got) == len(whole.records)
+    assert all(_same_record(a, b) for a, b in zip(got, whole.records, strict=True))
+    good, bad = attributed(whole, truth)
+    assert not bad and len(good) > 3800
+    w, s = whole.summary, res.summary
+    assert w["ambiguous_commands"] >= 18 and w["duplicates"] == 1 and w["unanswered_runs"]["n"] > 5
+    for key in w:
+        if key not in ("latency_ms", "period_ms"):
+            assert s[key] == w[key], key
+    for key in ("latency_ms", "period_ms"):
+        assert s[key]["n"] == w[key]["n"] and s[key]["max"] == pytest.approx(w[key]["max"])
+        for q in ("p50", "p99", "p999"):
+            assert s[key][q] == pytest.approx(w[key][q], abs=0.0051), (key, q)
+    assert res.first_state_t == pytest.approx(whole.state_times[0])
+
+
+def test_fixed_lag_answer_order_equals_the_whole_chain():
+    """_Chain.decide in steps of the streaming audit (fix what is 2 s back) gives the choices
+    of the Viterbi pass over the whole chain (resolve_answers), on chains with stalls: the
+    best path's prefix has settled long before 2 s."""
+    from hil.audit import _Chain, resolve_answers
+
+    rng = np.random.default_rng(5)
+    for trial in range(5):
+        n = 3000
+        t_state = np.arange(n + 60) * dbm.CYCLE
+        t_cmd, cands = [], []
+        k = 45
+        lag = 0.0
+        while k < n:
+            if rng.random() < 0.01:
+                lag = rng.uniform(0.0, 0.12)  # a stall: answers late, for a while
+            elif rng.random() < 0.1:
+                lag = 0.0
+            t = t_state[k] + 6e-4 + lag
+            newest = max(j for j in range(k, min(k + 60, n + 60)) if t_state[j] <= t
+                         and j % 15 == k % 15)
+            cands.append([newest - 15 * i for i in range(4)])
+            t_cmd.append(t)
+            k += 1 + int(rng.random() < 0.05)
+        whole = resolve_answers(t_cmd, cands, t_state, 0.07)
+        chain, got = _Chain(0.07), []
+        for t, c in zip(t_cmd, cands, strict=True):
+            chain.add(t, c, t_state)
+            if chain.t[-1] - chain.t[0] > 4.0:
+                got += chain.decide(int(np.searchsorted(np.array(chain.t), chain.t[-1] - 2.0)))
+        got += chain.decide(len(chain.t))
+        assert got == whole, trial
+        assert any(w != 0 for w in whole)  # some answers were attributed to an older state
+
+
+def _endless(n_cycles: int, t0: float = 1.7e9):
+    """A healthy loop of n_cycles, generated frame by frame (nothing held)."""
+    from dbc.traffic import C_PASSIVE, simulated_state
+
+    plant, ctrl = Codec(), Codec()
+    for k in range(n_cycles):
+        st = simulated_state(k % 1000)
+        st.seq = k % 15
+        frames = plant.encode_state(st)
+        for i, m in enumerate(frames):
+            m.timestamp = t0 + k * dbm.CYCLE + i * 3.2e-4
+            yield m
+        v = ctrl.quantize_state(st).x[11:15]
+        yield ctrl.encode_command(DamperCommand(seq=st.seq, forces=-C_PASSIVE * v,
+                                                mode=CommandMode.PASSIVE),
+                                  timestamp=frames[-1].timestamp + 6e-4)
+
+
+def test_streaming_audit_memory_does_not_grow_with_the_log():
+    """Peak Python memory of the streaming audit (tracemalloc) on a 10 s and a 40 s log: the
+    4x longer log costs less than 0.5 MB more (the whole-log audit holds about 1 kB per
+    command: 6 MB more for the 6000 commands)."""
+    import tracemalloc
+
+    from hil.audit import StreamAudit
+
+    peaks = []
+    for n in (2000, 8000):
+        audit = StreamAudit()
+        tracemalloc.start()
+        for m in _endless(n):
+            audit.feed(m)
+        s = audit.finish().summary
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert s["ok"] and s["states"] == s["answers"] == n, s["violations"]
+    assert peaks[1] - peaks[0] < 0.5e6, peaks
+
+
+def test_cli_stream_gives_the_same_audit_and_command_table(tmp_path, capsys):
+    """``truck-hil audit --stream`` on the 20 s faulty log: the same counts as the whole-log
+    audit, the same per-command CSV row for row (written as the audit goes), exit 1 for the
+    violations; ``--stream --plots`` is refused with exit 2 and says why."""
+    import csv
+
+    msgs, _ = _long_log()
+    log = tmp_path / "long.log"
+    write_messages(log, msgs)
+    out = {}
+    for mode in ("whole", "stream"):
+        extra = ["--stream"] if mode == "stream" else []
+        table = tmp_path / f"{mode}.csv"
+        assert cli_main(["audit", str(log), "--json", "--commands", str(table), *extra]) == 1
+        out[mode] = (json.loads(capsys.readouterr().out), list(csv.reader(open(table))))
+    (w, wrows), (s, srows) = out["whole"], out["stream"]
+    for key in ("states", "commands", "unmatched_commands", "duplicates", "ambiguous_commands",
+                "unanswered_states", "unanswered_runs", "non_passive", "e2e_errors", "modes"):
+        assert s[key] == w[key], key
+    assert srows == wrows and len(wrows) == 1 + w["commands"]
+    assert wrows[0][:4] == ["t", "state", "state_seq", "latency_ms"]
+    assert cli_main(["audit", str(log), "--stream", "--plots", str(tmp_path / "p")]) == 2
+    assert "--plots needs every record" in capsys.readouterr().err

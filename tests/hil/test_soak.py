@@ -204,8 +204,14 @@ def test_quick_soak_on_the_virtual_bus_and_audit_reproduces_it(tmp_path):
     got = got.get("summary", got)
     for key in ("states", "commands", "unmatched_commands", "unanswered_states", "non_passive",
                 "ambiguous_commands", "out_of_order_commands", "unanswered_runs", "fallbacks",
-                "e2e_errors", "latency_ms", "period_ms"):
+                "e2e_errors"):
         assert got[key] == rep["audit"][key], key
+    # the soak's audit streams the log (percentiles to 10 us bins), the CLI's is exact
+    for key in ("latency_ms", "period_ms"):
+        assert got[key]["n"] == rep["audit"][key]["n"]
+        assert got[key]["max"] == pytest.approx(rep["audit"][key]["max"], abs=1e-9)
+        for q in ("p50", "p99", "p999"):
+            assert got[key][q] == pytest.approx(rep["audit"][key][q], abs=0.0051), (key, q)
     assert rep["unanswered_by_cause"]["total"] == rep["audit"]["unanswered_states"]
     assert "ok" in rep["alias_check"]
     assert "ambiguous_commands" in rep["plant"]["audit"]
@@ -273,10 +279,10 @@ def test_running_plant_audit_counts_ambiguous_apart_from_unmatched():
         base.update(kw)
         return SimpleNamespace(**base)
 
-    agg = S._Agg(tolerance=8.0)
-    agg.add([rec(ambiguous=True), rec(), rec(state_n=3, margin=1.0, latency=0.001, t_bus=1.0),
+    agg = S._agg_class()(tolerance=8.0)
+    agg.add_all([rec(ambiguous=True), rec(), rec(state_n=3, margin=1.0, latency=0.001, t_bus=1.0),
              rec(out_of_order=True)])
-    s = agg.summary(states=4)
+    s = agg.summary(4)
     assert s["ambiguous_commands"] == 1 and s["unmatched_commands"] == 1
     assert s["out_of_order_commands"] == 1
     assert s["answers"] == 4 and s["unanswered_states"] == 3
@@ -324,23 +330,6 @@ def test_rt_puts_the_plant_above_the_daemon_unless_told(monkeypatch):
     assert seen[0].plant_answer_wait == pytest.approx(0.003)
     cli_main(["soak", "--duration", "1s", "--plant-answer-wait-ms", "0"])
     assert seen[-1].plant_answer_wait is None
-
-
-def test_duration_histogram_percentiles_match_numpy_in_fixed_memory():
-    """The plant's running audit keeps latency and period in fixed 10 us bins: percentiles
-    within a bin (5 us) of numpy's on the samples, exact count and max, and the same array
-    however many samples (no growth with the run length)."""
-    rng = np.random.default_rng(3)
-    x = np.concatenate([rng.exponential(1.5e-3, 20000), [0.0, -1e-6, 0.75]])
-    h = S.DurationHistogram()
-    size = h.counts.nbytes
-    for v in x:
-        h.add(float(v))
-    s = h.summary()
-    assert s["n"] == x.size and s["max"] == pytest.approx(750.0)
-    for key, q in (("p50", 50), ("p99", 99), ("p999", 99.9)):
-        assert s[key] == pytest.approx(1e3 * np.percentile(x, q), abs=0.011), key
-    assert h.counts.nbytes == size and S.DurationHistogram().summary()["p50"] is None
 
 
 def test_verdict_wants_a_solver_restart_per_kill():
