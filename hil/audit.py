@@ -2,7 +2,7 @@
 
 ``audit_messages(messages)`` reads the frames of a recorded bus log (candump .log, .asc, .blf,
 any python-can format via dbc.logs), checks every frame with the DBC (E2E, range; frames and
-states assembled by dbc.audit.join_commands_to_states), attributes every DamperCommand to the
+states assembled by dbc.audit.LogFrames), attributes every DamperCommand to the
 TruckState cycle it answers (same 4-bit sequence number, the newest such state completed before
 it and not more than 14 periods before it; the answer order resolves what the sequence cannot,
 see ``audit_messages``), and for each command computes its latency (command timestamp -
@@ -10,11 +10,15 @@ timestamp of the frame that completed the state), its passivity margin
 (``PassivityRegion.margin`` at the damper velocity of that state as decoded, min over the four
 dampers, N), its mode and reason.
 
+``StreamAudit`` is that audit one frame at a time in bounded memory (``audit_messages`` is
+it with every record kept): the soak's final audit and ``truck-hil audit --stream``, for logs
+of hours.
+
 Commands with mode FAILSAFE_NO_INPUT or SHUTDOWN (zero forces, "apply your own fail-safe law")
 do not answer a state: they are counted as ``failsafe_frames`` and left out of the join checks.
 
-The audit object (``summarize_records``), shared by ``truck-hil audit --json``, ``truck-hil
-demo --json`` (key ``audit``), the plant node's summary and the soak report::
+The audit object (``RecordTally``, ``summarize_records``), shared by ``truck-hil audit
+--json``, ``truck-hil demo --json`` (key ``audit``), the plant node's summary and the soak report::
 
     states, commands, answers, unmatched_commands, duplicates, ambiguous_commands,
     out_of_order_commands, unanswered_states, unanswered_runs (log audit only),

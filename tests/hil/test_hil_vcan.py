@@ -518,8 +518,9 @@ def test_short_soak_log_audit_reproduces_the_soak_counts(short_soak):
     # the recorder's own counts: every frame it read is a line of the log
     assert rep["recorder_frames"] == log.read_bytes().count(b"\n") > 0
     assert isinstance(rep["recorder_dropped"], int)
-    aud = subprocess.run(CLI + ["audit", str(log), "--json"], capture_output=True, text=True,
-                         timeout=600)
+    # `audit --stream` is the soak's own audit (StreamAudit): every key the same
+    aud = subprocess.run(CLI + ["audit", str(log), "--json", "--stream"], capture_output=True,
+                         text=True, timeout=600)
     got = json.loads(aud.stdout)
     got = got.get("summary", got)
     for key in ("states", "commands", "unmatched_commands", "unanswered_states", "non_passive",
