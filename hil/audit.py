@@ -18,13 +18,15 @@ Commands with mode FAILSAFE_NO_INPUT or SHUTDOWN (zero forces, "apply your own f
 do not answer a state: they are counted as ``failsafe_frames`` and left out of the join checks.
 
 The audit object (``RecordTally``, ``summarize_records``), shared by ``truck-hil audit
---json``, ``truck-hil demo --json`` (key ``audit``), the plant node's summary and the soak report::
+--json``, ``truck-hil demo --json`` (key ``audit``), the plant node's summary and the soak
+report::
 
     states, commands, answers, unmatched_commands, duplicates, ambiguous_commands,
-    out_of_order_commands, unanswered_states, unanswered_runs (log audit only),
-    non_passive, margin_min_N, tolerance_N, failsafe_frames, modes (mode -> count),
-    fallbacks (reason -> count), e2e_errors (kind -> count),
-    latency_ms, period_ms ({p50, p99, p999, max, n}), ok, violations (list of text)
+    out_of_order_commands, unanswered_states, unanswered_runs, unanswered_at (the last two:
+    log audit only; StreamAudit._close_run), non_passive, margin_min_N, tolerance_N,
+    failsafe_frames, modes (mode -> count), fallbacks (reason -> count),
+    e2e_errors (kind -> count), latency_ms, period_ms ({p50, p99, p999, max, n}), ok,
+    violations (list of text)
 
 A command is non-passive when its margin is below ``-tolerance`` (default: half the DBC force
 resolution, 8 N: the daemon checks the quantised forces against the region, so a force at the
@@ -304,6 +306,9 @@ _ORDER_COST = 10 ** 6  # an answer before an older one: the daemon answers in or
 _LATE_COST = 10  # an answer older than the alias window (the daemon promises never)
 STREAM_LAG_S = 2.0  # s: a streaming audit fixes the answer order's choices this far back
 REORDER_SLACK_S = 1.0  # s: a streaming audit takes a frame up to this far out of time order
+UNANSWERED_LISTED = 50  # unanswered runs described in ``unanswered_at`` (the first ones)
+SHOWN_RUNS = 5  # unanswered runs in the text summary
+STALL_CONTEXT_S = 0.3  # s around a run of unanswered states searched for the longest silence
 
 
 def _candidates(by_seq: dict[int, tuple[list[int], list[float]]], seq: int, t: float,
@@ -452,6 +457,9 @@ class StreamAudit:
         self.unanswered = 0
         self._runs = {"n": 0, "max": 0, "ge_15": 0}
         self._run = 0
+        self.unanswered_at: list[dict[str, Any]] = []  # the first runs, with their context
+        self._run_t0 = self._run_t1 = self._run_gap = 0.0  # the current run: times, state gap
+        self._cmd_t: deque[float] = deque()  # bus times of the recent commands
         self._ready = 0  # states below this index are old enough to be counted
         self._lo = 0  # states below this index are forgotten
         self._undecided: deque[_Answer] = deque()  # in-order answers awaiting the chain
@@ -498,10 +506,11 @@ class StreamAudit:
             n -= 1
         self._count_states(n)
         if self._run:
-            self._close_run()
+            self._close_run(n)
         summary = self.tally.summary(n, e2e_errors=self.frames.e2e_errors(),
                                      unanswered=self.unanswered)
         summary["unanswered_runs"] = dict(self._runs)
+        summary["unanswered_at"] = list(self.unanswered_at)
         times = np.frombuffer(self.state_times, dtype=float)[:n] if self.state_times else \
             np.zeros(0)
         return AuditResult(records=self.records, state_times=np.array(times),
@@ -535,6 +544,8 @@ class StreamAudit:
         while self._out and self._out[0].done:
             rec = self._out.popleft().rec
             self.tally.add(rec)
+            if rec.mode:
+                self._cmd_t.append(rec.t_bus)
             if self.on_record is not None:
                 self.on_record(rec)
             if self.keep_records:
@@ -604,21 +615,53 @@ class StreamAudit:
 
     def _count_states(self, upto: int) -> None:
         """States ``_final`` .. ``upto`` - 1 can get no more answers: count them."""
+        t = self._t
         for i in range(self._final, upto):
             if i in self._answered:
                 self._answered.discard(i)
                 if self._run:
-                    self._close_run()
+                    self._close_run(i)
+                continue
+            self.unanswered += 1
+            if not self._run:  # a run starts: its time and the state gaps before it
+                self._run_t0 = t[i]
+                self._run_gap = self._state_gap(max(i - 40, self._lo + 1), i)
             else:
-                self.unanswered += 1
-                self._run += 1
+                self._run_gap = max(self._run_gap, self._state_gap(i, i))
+            self._run_t1 = t[i]
+            self._run += 1
         self._final = max(self._final, upto)
 
-    def _close_run(self) -> None:
+    def _state_gap(self, lo: int, hi: int) -> float:
+        """The longest interval between consecutive states lo-1 .. hi (those still held), s."""
+        t = self._t
+        return max((t[k] - t[k - 1] for k in range(lo, hi + 1) if k - 1 in t and k in t),
+                   default=0.0)
+
+    def _close_run(self, end: int) -> None:
+        """A run of unanswered states ends before state ``end``: count it, and describe the
+        first UNANSWERED_LISTED runs: when (``t_s``, bus s from the first state), how many
+        states, and the longest silence around it of the plant's state stream (40 states
+        before to 5 after) and of the commands (within STALL_CONTEXT_S, the commands
+        bracketing that window included): ``max_state_gap_ms``, ``max_command_gap_ms``. A
+        command silence much longer than the state gap: the controller stalled while the
+        plant ran; both long: the whole machine (e.g. a virtual machine or UML guest)
+        stopped."""
         r = self._runs
         r["n"] += 1
         r["max"] = max(r["max"], self._run)
         r["ge_15"] += self._run >= SEQ_MODULUS
+        if len(self.unanswered_at) < UNANSWERED_LISTED:
+            state_gap = max(self._run_gap, self._state_gap(end, min(end + 5, self._n - 1)))
+            c, t0, t1 = self._cmd_t, self._run_t0, self._run_t1
+            a = max(bisect.bisect_left(c, t0 - STALL_CONTEXT_S) - 1, 0)
+            b = min(bisect.bisect_right(c, t1 + STALL_CONTEXT_S) + 1, len(c))
+            cmd = [c[k] for k in range(a, b)]
+            cmd_gap = max((y - x for x, y in zip(cmd, cmd[1:], strict=False)), default=0.0)
+            self.unanswered_at.append({
+                "t_s": round(t0 - (self.first_state_t or t0), 3), "states": self._run,
+                "max_state_gap_ms": round(1e3 * state_gap, 2),
+                "max_command_gap_ms": round(1e3 * cmd_gap, 2)})
         self._run = 0
 
     def _prune(self, upto: int) -> None:
@@ -629,6 +672,9 @@ class StreamAudit:
             self._t.pop(i, None)
             self._v.pop(i, None)
         self._lo = max(self._lo, low)
+        keep_from = self._t[self._lo] - 5.0 if self._lo in self._t else -math.inf
+        while self._cmd_t and self._cmd_t[0] < keep_from:
+            self._cmd_t.popleft()
         for idx, times in self._by_seq.values():
             cut = bisect.bisect_left(idx, low)
             if cut:
@@ -740,6 +786,14 @@ def format_summary(s: dict[str, Any]) -> str:
         f"  command period       {_fmt(s['period_ms'])}",
         f"  verdict              {verdict}",
     ]
+    at = s.get("unanswered_at") or []
+    for u in at[:SHOWN_RUNS]:
+        lines.insert(-7, f"    at {u['t_s']:10.3f} s     {u['states']} state(s); longest silence "
+                         f"around: commands {u['max_command_gap_ms']:.1f} ms, states "
+                         f"{u['max_state_gap_ms']:.1f} ms")
+    if len(at) > SHOWN_RUNS:
+        lines.insert(-7, f"    ... {s['unanswered_runs']['n'] - SHOWN_RUNS} more run(s) "
+                         "(--json: unanswered_at)")
     return "\n".join(lines)
 
 

@@ -496,3 +496,29 @@ def test_cli_stream_gives_the_same_audit_and_command_table(tmp_path, capsys):
     assert wrows[0][:4] == ["t", "state", "state_seq", "latency_ms"]
     assert cli_main(["audit", str(log), "--stream", "--plots", str(tmp_path / "p")]) == 2
     assert "--plots needs every record" in capsys.readouterr().err
+
+
+def test_unanswered_runs_are_located_and_tell_a_controller_stall_from_a_machine_stall():
+    """``unanswered_at`` lists each run of unanswered states with its time and the longest
+    silences around it. The controller silent for 20 states while the plant runs: a command
+    gap of ~21 periods beside a 5 ms state gap. The whole machine stopped for 100 ms after
+    state 300 (no states, the answer 100 ms late, unmatched): both gaps ~105 ms."""
+    t0 = 1.7e9
+
+    def t_of(k):
+        return t0 + k * dbm.CYCLE + (0.1 if k > 300 else 0.0)
+
+    def t_cmd(k, done):
+        return done + (0.1 if k == 300 else 6e-4)
+
+    msgs, _ = synth(400, skip=set(range(100, 120)), t_of=t_of, t_cmd=t_cmd)
+    s = audit_messages(msgs).summary
+    (ctrl, machine) = s["unanswered_at"]
+    assert ctrl["states"] == 20 and ctrl["t_s"] == pytest.approx(0.5, abs=1e-6)
+    assert ctrl["max_state_gap_ms"] == pytest.approx(5.0, abs=0.01)
+    assert ctrl["max_command_gap_ms"] == pytest.approx(21 * 5.0, abs=0.01)
+    assert machine["states"] == 1 and machine["t_s"] == pytest.approx(1.5, abs=1e-6)
+    assert machine["max_state_gap_ms"] == pytest.approx(105.0, abs=0.01)
+    # 299's answer (0.6 ms after it) to 300's late one (100 ms after 300, 5 ms later)
+    assert machine["max_command_gap_ms"] == pytest.approx(104.4, abs=0.01)
+    assert s["unanswered_runs"] == {"n": 2, "max": 20, "ge_15": 1}
