@@ -226,6 +226,7 @@ class ControlLoop:
         seq64 = self._unwrap(ev.seq)
         faults = list(ev.faults)
         age = now - ev.t_arrival
+        st.worst_pickup.offer(age, seq64)
         if (superseded or age > self.max_state_age) and not faults:
             # The loop got to this state too late to solve it within its deadline (the daemon
             # lagged: stall, burst, slow host), or it already holds a newer one. Not solved:
@@ -362,8 +363,9 @@ class ControlLoop:
         sent = self._send(msg)
         t_sent = self.clock()
         # ---- the cycle is over: bookkeeping only ----
+        st.worst_cycle.offer(t_sent - now, seq64)
         self._answered += 1
-        self._count_command(ev.seq, t_arr, t_sent, cmd_mode, reason)
+        self._count_command(ev.seq, seq64, t_arr, t_sent, cmd_mode, reason)
         if math.isfinite(solve):
             st.r_solve.put(solve)
             st.solve.observe(solve)
@@ -393,8 +395,8 @@ class ControlLoop:
             gc.collect(2 if self._answered % GC_FULL_EVERY == 0 else 0)
         self._maybe_restart_worker(t_sent)
 
-    def _count_command(self, seq: int, t_arr: float, t_sent: float, mode: CommandMode,
-                       reason: str) -> None:
+    def _count_command(self, seq: int, seq64: int, t_arr: float, t_sent: float,
+                       mode: CommandMode, reason: str) -> None:
         """Counts, latency and period of one state-answering command put on the bus."""
         st = self.stats
         self._last_seq = seq
@@ -403,6 +405,7 @@ class ControlLoop:
         st.latency.observe(latency)
         if self._last_cmd_t is not None:
             st.r_period.put(t_sent - self._last_cmd_t)
+            st.worst_period.offer(t_sent - self._last_cmd_t, seq64)
         self._last_cmd_t = t_sent
         st.commands[mode.name] += 1
         if reason:
@@ -434,7 +437,7 @@ class ControlLoop:
         self.safety.record(forces, t_sent)
         reason = "superseded" if superseded else "late_pickup"
         st.stale_answered += 1
-        self._count_command(ev.seq, t_arr, t_sent, mode, reason)
+        self._count_command(ev.seq, seq64, t_arr, t_sent, mode, reason)
         if t_sent > deadline or not sent:
             st.deadline_misses += 1
         if self.on_command is not None:

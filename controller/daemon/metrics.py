@@ -6,6 +6,8 @@ runs only when the endpoint is scraped, and summarised on exit.
 from __future__ import annotations
 
 import bisect
+import math
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -49,6 +51,34 @@ class Ring:
             return self.buf[:n].copy()
         k = self.i % self.buf.shape[0]
         return np.concatenate([self.buf[k:], self.buf[:k]])
+
+
+class Worst:
+    """The ``k`` largest values of one duration (s) with when they happened (wall clock, to
+    find them in a bus log) and the state's 64-bit sequence number. One comparison per
+    cycle; a value is stored (a tuple, and time.time()) only when it beats the smallest
+    kept, which after the first ``k`` cycles is rare by construction."""
+
+    __slots__ = ("k", "items", "floor")
+
+    def __init__(self, k: int = 10) -> None:
+        self.k = k
+        self.items: list[tuple[float, float, int]] = []
+        self.floor = -math.inf
+
+    def offer(self, value: float, seq64: int) -> None:
+        if value <= self.floor:
+            return
+        self.items.append((value, time.time(), seq64))
+        if len(self.items) > self.k:
+            self.items.sort(reverse=True)
+            del self.items[self.k:]
+            self.floor = self.items[-1][0]
+
+    def summary(self) -> list[dict[str, float | int]]:
+        """Largest first: ``ms``, ``wall`` (s since the epoch), ``seq64``."""
+        return [{"ms": round(v * 1e3, 3), "wall": round(w, 4), "seq64": q}
+                for v, w, q in sorted(self.items, reverse=True)]
 
 
 def percentiles(x: np.ndarray) -> dict[str, float]:
@@ -99,6 +129,10 @@ class Stats:
         self.r_solve = Ring(self.ring_size)  # solver time inside the worker, s
         self.r_roundtrip = Ring(self.ring_size)  # request sent -> answer read, s
         self.r_solve_cpu = Ring(self.ring_size)  # thread CPU time of the solve, s
+        # where the worst cycles were: what to look at in the bus log around a stall
+        self.worst_pickup = Worst()  # state arrival (kernel timestamp) -> the loop took it
+        self.worst_cycle = Worst()  # the loop took the state -> its command was sent
+        self.worst_period = Worst()  # between consecutive commands
 
     def summary(self) -> dict:
         return {
@@ -129,6 +163,9 @@ class Stats:
             "solve": percentiles(self.r_solve.values()),
             "roundtrip": percentiles(self.r_roundtrip.values()),
             "solve_cpu": percentiles(self.r_solve_cpu.values()),
+            "worst": {"pickup": self.worst_pickup.summary(),
+                      "cycle": self.worst_cycle.summary(),
+                      "period": self.worst_period.summary()},
         }
 
 
@@ -160,6 +197,11 @@ def format_summary(s: dict) -> str:
            f"worker restarts {s['worker_restarts']}",
            line("latency", s["latency"]), line("period", s["period"]),
            line("solve", s["solve"]), line("roundtrip", s["roundtrip"])]
+    worst = s.get("worst") or {}
+    if worst.get("pickup") and worst.get("period"):
+        p, g = worst["pickup"][0], worst["period"][0]
+        out.append(f"  worst: pick-up {p['ms']:.1f} ms (state {p['seq64']}), command gap "
+                   f"{g['ms']:.1f} ms (state {g['seq64']}); --summary-json: worst")
     return "\n".join(out)
 
 

@@ -297,6 +297,29 @@ def test_skipped_states_are_left_unanswered_with_answer_skipped_off():
     assert summary["fallbacks"].get("superseded", 0) == 0
 
 
+def test_the_worst_cycles_are_kept_with_their_wall_time_and_state():
+    """The loop stalls 100 ms after answering state 100: the exit summary's ``worst`` lists
+    it where it shows - the longest pick-up delay (a state queued during the stall, read
+    ~100 ms after its arrival) and the longest gap between commands (>= the stall), with the
+    wall-clock time inside the run and the state number just after 100; the 10 largest of
+    each, largest first; the cycle times of a healthy passive loop stay far below."""
+    import time
+
+    t0 = time.time()
+    seen, summary, loop = run_daemon(160, loop_stall_seqs=[100], loop_stall_s=0.1)
+    w = summary["worst"]
+    assert set(w) == {"pickup", "cycle", "period"}
+    for key in w:
+        ms = [e["ms"] for e in w[key]]
+        assert len(ms) == 10 and ms == sorted(ms, reverse=True), key
+        assert all(t0 <= e["wall"] <= time.time() for e in w[key]), key
+    pick, gap = w["pickup"][0], w["period"][0]
+    assert 90.0 <= pick["ms"] <= 130.0 and 100 < pick["seq64"] <= 125, pick
+    assert gap["ms"] >= 99.0 and 100 < gap["seq64"] <= 125, gap
+    assert w["pickup"][1]["ms"] > 60.0  # the stall's other queued states come next
+    assert w["cycle"][0]["ms"] < 50.0
+
+
 def test_without_the_age_limit_the_stalled_loop_answers_an_old_state():
     """Control for the age rule (it can fail): with timing.max_state_age at 65 ms the same
     kind of stall (50 ms) with a silent sender makes the loop answer state 251 about 45 ms
