@@ -784,6 +784,7 @@ def run_soak(cfg: SoakConfig, progress=None) -> tuple[int, dict[str, Any]]:
     })
     d = rep.get("daemon") or {}
     rep["unanswered_by_cause"] = unanswered_causes(s, d)
+    rep["unanswered_stalls"] = unanswered_stalls(s, d, aud.first_state_t)
     rep["alias_check"] = alias_check(d)
     rep["deadline_misses"] = d.get("deadline_misses")
     rep["fallbacks"] = s["fallbacks"]
@@ -852,6 +853,32 @@ def unanswered_causes(audit: dict[str, Any], daemon: dict[str, Any]) -> dict[str
             "daemon_not_answered_other": unans - (skipped - answered),
             "not_accounted_by_daemon": total - unans,
             "daemon_states": daemon.get("states")}
+
+
+def unanswered_stalls(audit: dict[str, Any], daemon: dict[str, Any],
+                      first_wall: float | None, window: float = 0.5) -> list[dict[str, Any]]:
+    """Each listed run of unanswered states (the log audit's ``unanswered_at``) with what
+    stopped: ``machine`` when the plant's own state stream was silent for at least half of
+    the command silence around it (the whole guest or host stopped), else ``controller``
+    (the daemon was silent while the plant ran). Beside it the daemon's own worst pick-up
+    delay and command gap (its summary's ``worst``, wall clock) within ``window`` s of the
+    run: a long pick-up delay says the daemon's loop did not get to the state (not
+    scheduled, or blocked before reading); none says it was not among the daemon's 10
+    worst. The bus times are wall clock (kernel receive stamps), as the daemon's."""
+    worst = (daemon or {}).get("worst") or {}
+
+    def near(kind: str, t: float) -> float | None:
+        ms = [e["ms"] for e in worst.get(kind, []) if abs(e["wall"] - t) <= window]
+        return max(ms) if ms else None
+
+    out = []
+    for u in audit.get("unanswered_at") or []:
+        t = (first_wall or 0.0) + u["t_s"]
+        machine = u["max_state_gap_ms"] >= 0.5 * u["max_command_gap_ms"]
+        out.append({**u, "stopped": "machine" if machine else "controller",
+                    "daemon_worst_pickup_ms": near("pickup", t),
+                    "daemon_worst_period_ms": near("period", t)})
+    return out
 
 
 def alias_check(daemon: dict[str, Any], period: float = 0.005) -> dict[str, Any]:
@@ -1177,6 +1204,15 @@ def format_report(rep: dict[str, Any]) -> str:
     if k:
         lines.append(f"  solver killed {k['kills']} time(s) every {k['every_s']:g} s, daemon "
                      f"restarts {(rep.get('daemon') or {}).get('worker_restarts')}")
+    stalls = rep.get("unanswered_stalls") or []
+    for u in stalls[:5]:
+        pick = u.get("daemon_worst_pickup_ms")
+        lines.append(f"  unanswered at {u['t_s']:.2f} s: {u['states']} state(s), stopped: "
+                     f"{u['stopped']} (commands silent {u['max_command_gap_ms']:.0f} ms, states "
+                     f"{u['max_state_gap_ms']:.0f} ms; daemon's worst pick-up near: "
+                     + ("-" if pick is None else f"{pick:.0f} ms") + ")")
+    if len(stalls) > 5:
+        lines.append(f"  ... {len(stalls) - 5} more (--json: unanswered_stalls)")
     lines.append(format_summary(a))
     v = rep["verdict"]
     lines.append("SOAK OK" if v["ok"] else "SOAK FAILED: " + "; ".join(v["problems"]))

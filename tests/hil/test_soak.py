@@ -412,3 +412,22 @@ def test_soak_cli_refuses_the_solver_killer_without_processes():
     r = subprocess.run([sys.executable, "-m", "hil", "soak", "--duration", "1s",
                         "--kill-solver-every", "0s"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "duration" in r.stderr
+
+
+def test_unanswered_stalls_say_what_stopped_and_what_the_daemon_saw():
+    """A run where the commands were silent 139 ms but the states only 30 ms: the controller
+    stopped while the plant ran, and the daemon's worst pick-up (110 ms, 0.2 s away) is
+    beside it; a run where both were silent ~70 ms: the machine stopped, and no daemon
+    entry lies within 0.5 s of it."""
+    audit = {"unanswered_at": [
+        {"t_s": 100.0, "states": 12, "max_state_gap_ms": 30.2, "max_command_gap_ms": 138.8},
+        {"t_s": 500.0, "states": 1, "max_state_gap_ms": 70.3, "max_command_gap_ms": 79.3}]}
+    daemon = {"worst": {"pickup": [{"ms": 110.0, "wall": 1100.2, "seq64": 7},
+                                   {"ms": 20.0, "wall": 1400.0, "seq64": 9}],
+                        "period": [{"ms": 140.0, "wall": 1100.3, "seq64": 7}]}}
+    ctrl, machine = S.unanswered_stalls(audit, daemon, first_wall=1000.0)
+    assert ctrl["stopped"] == "controller" and ctrl["states"] == 12
+    assert ctrl["daemon_worst_pickup_ms"] == 110.0 and ctrl["daemon_worst_period_ms"] == 140.0
+    assert machine["stopped"] == "machine"
+    assert machine["daemon_worst_pickup_ms"] is None and machine["daemon_worst_period_ms"] is None
+    assert S.unanswered_stalls({"unanswered_states": 0}, {}, None) == []
