@@ -306,7 +306,7 @@ _ORDER_COST = 10 ** 6  # an answer before an older one: the daemon answers in or
 _LATE_COST = 10  # an answer older than the alias window (the daemon promises never)
 STREAM_LAG_S = 2.0  # s: a streaming audit fixes the answer order's choices this far back
 REORDER_SLACK_S = 1.0  # s: a streaming audit takes a frame up to this far out of time order
-UNANSWERED_LISTED = 50  # unanswered runs described in ``unanswered_at`` (the first ones)
+UNANSWERED_LISTED = 50  # unanswered runs described in ``unanswered_at`` (the longest ones)
 SHOWN_RUNS = 5  # unanswered runs in the text summary
 STALL_CONTEXT_S = 0.3  # s around a run of unanswered states searched for the longest silence
 
@@ -640,28 +640,31 @@ class StreamAudit:
 
     def _close_run(self, end: int) -> None:
         """A run of unanswered states ends before state ``end``: count it, and describe the
-        first UNANSWERED_LISTED runs: when (``t_s``, bus s from the first state), how many
-        states, and the longest silence around it of the plant's state stream (40 states
-        before to 5 after) and of the commands (within STALL_CONTEXT_S, the commands
-        bracketing that window included): ``max_state_gap_ms``, ``max_command_gap_ms``. A
-        command silence much longer than the state gap: the controller stalled while the
-        plant ran; both long: the whole machine (e.g. a virtual machine or UML guest)
-        stopped."""
+        UNANSWERED_LISTED longest runs (in time order): when (``t_s``, bus s from the first
+        state), how many states, and the longest silence around it of the plant's state
+        stream (40 states before to 5 after) and of the commands (within STALL_CONTEXT_S, the
+        commands bracketing that window included): ``max_state_gap_ms``,
+        ``max_command_gap_ms``. A command silence much longer than the state gap: the
+        controller stalled while the plant ran; both long: the whole machine (e.g. a virtual
+        machine or UML guest) stopped."""
         r = self._runs
         r["n"] += 1
         r["max"] = max(r["max"], self._run)
         r["ge_15"] += self._run >= SEQ_MODULUS
-        if len(self.unanswered_at) < UNANSWERED_LISTED:
+        at = self.unanswered_at
+        if len(at) < UNANSWERED_LISTED or self._run > min(u["states"] for u in at):
             state_gap = max(self._run_gap, self._state_gap(end, min(end + 5, self._n - 1)))
             c, t0, t1 = self._cmd_t, self._run_t0, self._run_t1
             a = max(bisect.bisect_left(c, t0 - STALL_CONTEXT_S) - 1, 0)
             b = min(bisect.bisect_right(c, t1 + STALL_CONTEXT_S) + 1, len(c))
             cmd = [c[k] for k in range(a, b)]
             cmd_gap = max((y - x for x, y in zip(cmd, cmd[1:], strict=False)), default=0.0)
-            self.unanswered_at.append({
+            at.append({
                 "t_s": round(t0 - (self.first_state_t or t0), 3), "states": self._run,
                 "max_state_gap_ms": round(1e3 * state_gap, 2),
                 "max_command_gap_ms": round(1e3 * cmd_gap, 2)})
+            if len(at) > UNANSWERED_LISTED:  # the longest runs stay (of a tie, the earlier)
+                at.remove(min(reversed(at), key=lambda u: u["states"]))
         self._run = 0
 
     def _prune(self, upto: int) -> None:

@@ -54,25 +54,38 @@ class Ring:
 
 
 class Worst:
-    """The ``k`` largest values of one duration (s) with when they happened (wall clock, to
-    find them in a bus log) and the state's 64-bit sequence number. One comparison per
-    cycle; a value is stored (a tuple, and time.time()) only when it beats the smallest
-    kept, which after the first ``k`` cycles is rare by construction."""
+    """The ``k`` largest values of one duration (s), one per episode, with when they happened
+    (wall clock, to find them in a bus log) and the state's 64-bit sequence number. Values
+    within ``episode_s`` of a kept one are one episode (a stall delays a run of states): only
+    its largest is kept, so the list names ``k`` distinct episodes. One comparison per cycle;
+    a value is stored (a tuple, and time.time()) only when it beats the smallest kept, which
+    after the first ``k`` episodes is rare by construction."""
 
-    __slots__ = ("k", "items", "floor")
+    __slots__ = ("k", "episode_s", "items", "floor")
 
-    def __init__(self, k: int = 10) -> None:
+    def __init__(self, k: int = 10, episode_s: float = 1.0) -> None:
         self.k = k
+        self.episode_s = episode_s
         self.items: list[tuple[float, float, int]] = []
         self.floor = -math.inf
 
     def offer(self, value: float, seq64: int) -> None:
         if value <= self.floor:
             return
-        self.items.append((value, time.time(), seq64))
-        if len(self.items) > self.k:
-            self.items.sort(reverse=True)
-            del self.items[self.k:]
+        wall = time.time()
+        for i, (v, w, _) in enumerate(self.items):
+            if abs(wall - w) <= self.episode_s:  # the same episode: keep its largest
+                if value > v:
+                    self.items[i] = (value, wall, seq64)
+                    self._trim()
+                return
+        self.items.append((value, wall, seq64))
+        self._trim()
+
+    def _trim(self) -> None:
+        self.items.sort(reverse=True)
+        del self.items[self.k:]
+        if len(self.items) == self.k:
             self.floor = self.items[-1][0]
 
     def summary(self) -> list[dict[str, float | int]]:

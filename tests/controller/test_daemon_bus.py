@@ -297,26 +297,30 @@ def test_skipped_states_are_left_unanswered_with_answer_skipped_off():
     assert summary["fallbacks"].get("superseded", 0) == 0
 
 
-def test_the_worst_cycles_are_kept_with_their_wall_time_and_state():
-    """The loop stalls 100 ms after answering state 100: the exit summary's ``worst`` lists
-    it where it shows - the longest pick-up delay (a state queued during the stall, read
-    ~100 ms after its arrival) and the longest gap between commands (>= the stall), with the
-    wall-clock time inside the run and the state number just after 100; the 10 largest of
-    each, largest first; the cycle times of a healthy passive loop stay far below."""
+def test_the_worst_cycles_are_kept_per_episode_with_their_wall_time_and_state():
+    """The loop stalls 100 ms after answering states 100 and 350 (1.25 s apart): the exit
+    summary's ``worst`` names both as two episodes - the longest pick-up delays (a state
+    queued during the stall, read ~100 ms after its arrival) and the longest gaps between
+    commands (>= the stall), each with the wall time inside the run and the state number just
+    after the stall - not ten states of one stall; the cycle times of a healthy passive loop
+    stay far below."""
     import time
 
     t0 = time.time()
-    seen, summary, loop = run_daemon(160, loop_stall_seqs=[100], loop_stall_s=0.1)
+    seen, summary, loop = run_daemon(400, loop_stall_seqs=[100, 350], loop_stall_s=0.1)
     w = summary["worst"]
     assert set(w) == {"pickup", "cycle", "period"}
     for key in w:
         ms = [e["ms"] for e in w[key]]
-        assert len(ms) == 10 and ms == sorted(ms, reverse=True), key
-        assert all(t0 <= e["wall"] <= time.time() for e in w[key]), key
-    pick, gap = w["pickup"][0], w["period"][0]
-    assert 90.0 <= pick["ms"] <= 130.0 and 100 < pick["seq64"] <= 125, pick
-    assert gap["ms"] >= 99.0 and 100 < gap["seq64"] <= 125, gap
-    assert w["pickup"][1]["ms"] > 60.0  # the stall's other queued states come next
+        assert ms == sorted(ms, reverse=True) and len(ms) <= 10, key
+        walls = sorted(e["wall"] for e in w[key])
+        assert all(t0 <= x <= time.time() for x in walls), key
+        assert all(b - a > 1.0 for a, b in zip(walls, walls[1:], strict=False)), key
+    for key, lo in (("pickup", 90.0), ("period", 99.0)):
+        top = sorted(w[key][:2], key=lambda e: e["seq64"])
+        assert [e["ms"] >= lo for e in top] == [True, True], (key, w[key])
+        assert 100 < top[0]["seq64"] <= 125 and 350 < top[1]["seq64"] <= 375, (key, top)
+        assert all(e["ms"] < 60.0 for e in w[key][2:]), (key, w[key])  # nothing else stalled
     assert w["cycle"][0]["ms"] < 50.0
 
 

@@ -522,3 +522,18 @@ def test_unanswered_runs_are_located_and_tell_a_controller_stall_from_a_machine_
     # 299's answer (0.6 ms after it) to 300's late one (100 ms after 300, 5 ms later)
     assert machine["max_command_gap_ms"] == pytest.approx(104.4, abs=0.01)
     assert s["unanswered_runs"] == {"n": 2, "max": 20, "ge_15": 1}
+
+
+def test_unanswered_at_keeps_the_longest_runs_in_time_order():
+    """60 single skipped states, then a run of 3: 61 runs, the 50 listed are the longest
+    (the run of 3 and the 49 earliest single ones), in time order."""
+    from hil.audit import UNANSWERED_LISTED
+
+    skip = {10 * k for k in range(1, 61)} | {700, 701, 702}
+    msgs, _ = synth(720, skip=skip)
+    s = audit_messages(msgs).summary
+    at = s["unanswered_at"]
+    assert s["unanswered_runs"]["n"] == 61 and len(at) == UNANSWERED_LISTED == 50
+    assert [u["t_s"] for u in at] == sorted(u["t_s"] for u in at)
+    assert at[-1]["states"] == 3 and at[-1]["t_s"] == pytest.approx(3.5, abs=1e-6)
+    assert [u["t_s"] for u in at[:-1]] == pytest.approx([0.05 * k for k in range(1, 50)])
