@@ -563,14 +563,23 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
     assert rep["audit"]["non_passive"] == 0 and rep["plant"]["audit"]["non_passive_applied"] == 0
     aud = audit_log(log)
     assert aud.summary["non_passive"] == 0
+    degraded = ("FALLBACK_RECOVERING", "FALLBACK_STALE_INPUT", "FAILSAFE_NO_INPUT")
     for k in kills["at"]:
-        assert k["solver_failure_fallbacks"] > 0 and k["resumed_after_s"] is not None, kills
+        assert k["resumed_after_s"] is not None, kills
         after = [r for r in aud.records if r.mode and k["wall"] < r.t_bus]
         modes = [r.mode for r in after]
-        first_fb = modes.index("FALLBACK_SOLVER_FAILURE")
-        assert "ACTIVE" in modes[first_fb:]
-        # until MPC is back nothing but passive fallbacks (and degraded modes) were sent
-        back = next(r.t_bus for r in after[first_fb:] if r.mode == "ACTIVE")
+        if k["solver_failure_fallbacks"]:
+            start = modes.index("FALLBACK_SOLVER_FAILURE")
+        else:
+            # The kill stalled the guest (UML: SIGKILL and the fork of the next solver on its
+            # one CPU), the daemon went degraded on the late input, and a degraded daemon does
+            # not ask its solver: it restarted it without a solver-failure frame (CI, 15:48
+            # UTC). MPC is back at the first ACTIVE but the window's first command.
+            assert set(modes[:50]) & set(degraded), modes[:50]
+            start = 0
+        back = next(r.t_bus for r in after[start + 1:] if r.mode == "ACTIVE")
         assert back - k["wall"] == pytest.approx(k["resumed_after_s"], abs=1e-3)
+    if os.environ.get("TRUCK_HIL_VCAN_RUNNER") != "uml":  # a quiet CPU: the wire says it
+        assert all(k["solver_failure_fallbacks"] > 0 for k in kills["at"]), kills
     problems = [p for p in rep["verdict"]["problems"] if "solver" in p]
     assert not problems, problems
