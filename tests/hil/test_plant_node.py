@@ -244,8 +244,13 @@ def test_answers_after_skipped_states_are_matched_to_their_own_state():
     matched = [r for r in res.commands if r.state_n is not None]
     for r in matched:
         assert np.array_equal(r.forces, f_of(r.state_n)), r.state_n
-    assert a["ambiguous_commands"] == 0 and a["out_of_order_commands"] == 0
-    assert a["duplicates"] == 0
+    # Ambiguous only after a stall of the node itself: this node (no slip_after) then sends its
+    # late states in a burst, and 15 states inside the 70 ms window make the state after a
+    # 15-state skip share its sequence with the skipped one (fresh-clone CI on a host with
+    # steal-time bursts, 2026-12-13 16:00 UTC: 5 ambiguous). Never misattributed (above).
+    if a["ambiguous_commands"]:
+        assert res.summary["state_send_lateness_ms"]["max"] > 5.0, res.summary
+    assert a["out_of_order_commands"] == 0 and a["duplicates"] == 0
     got = {r.state_n for r in matched}
     assert not got & SKIPS
     # timing slack on a loaded host: an answer more than 14 periods late would be unmatched
