@@ -226,7 +226,7 @@ class ControlLoop:
         seq64 = self._unwrap(ev.seq)
         faults = list(ev.faults)
         age = now - ev.t_arrival
-        st.worst_pickup.offer(age, seq64)
+        st.worst_pickup.offer(age, seq64, now)
         if (superseded or age > self.max_state_age) and not faults:
             # The loop got to this state too late to solve it within its deadline (the daemon
             # lagged: stall, burst, slow host), or it already holds a newer one. Not solved:
@@ -363,7 +363,7 @@ class ControlLoop:
         sent = self._send(msg)
         t_sent = self.clock()
         # ---- the cycle is over: bookkeeping only ----
-        st.worst_cycle.offer(t_sent - now, seq64)
+        st.worst_cycle.offer(t_sent - now, seq64, t_sent)
         self._answered += 1
         self._count_command(ev.seq, seq64, t_arr, t_sent, cmd_mode, reason)
         if math.isfinite(solve):
@@ -405,7 +405,7 @@ class ControlLoop:
         st.latency.observe(latency)
         if self._last_cmd_t is not None:
             st.r_period.put(t_sent - self._last_cmd_t)
-            st.worst_period.offer(t_sent - self._last_cmd_t, seq64)
+            st.worst_period.offer(t_sent - self._last_cmd_t, seq64, t_sent)
         self._last_cmd_t = t_sent
         st.commands[mode.name] += 1
         if reason:

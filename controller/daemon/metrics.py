@@ -55,31 +55,32 @@ class Ring:
 
 class Worst:
     """The ``k`` largest values of one duration (s), one per episode, with when they happened
-    (wall clock, to find them in a bus log) and the state's 64-bit sequence number. Values
-    within ``episode_s`` of a kept one are one episode (a stall delays a run of states): only
-    its largest is kept, so the list names ``k`` distinct episodes. One comparison per cycle;
-    a value is stored (a tuple, and time.time()) only when it beats the smallest kept, which
-    after the first ``k`` episodes is rare by construction."""
+    and the state's 64-bit sequence number. ``t`` is the loop's own clock (CLOCK_MONOTONIC,
+    the default ``ControlLoop`` clock): the cycle already holds it, so an offer costs no clock
+    read; ``summary`` turns it into wall time (s since the epoch, to find the episode in a bus
+    log). Values within ``episode_s`` of a kept one are one episode (a stall delays a run of
+    states): only its largest is kept, so the list names ``k`` distinct episodes. One
+    comparison per cycle once ``k`` episodes are kept; before that (the first seconds of a run)
+    a scan of at most ``k`` tuples."""
 
     __slots__ = ("k", "episode_s", "items", "floor")
 
     def __init__(self, k: int = 10, episode_s: float = 1.0) -> None:
         self.k = k
         self.episode_s = episode_s
-        self.items: list[tuple[float, float, int]] = []
+        self.items: list[tuple[float, float, int]] = []  # (value s, loop time s, seq64)
         self.floor = -math.inf
 
-    def offer(self, value: float, seq64: int) -> None:
+    def offer(self, value: float, seq64: int, t: float) -> None:
         if value <= self.floor:
             return
-        wall = time.time()
         for i, (v, w, _) in enumerate(self.items):
-            if abs(wall - w) <= self.episode_s:  # the same episode: keep its largest
+            if abs(t - w) <= self.episode_s:  # the same episode: keep its largest
                 if value > v:
-                    self.items[i] = (value, wall, seq64)
+                    self.items[i] = (value, t, seq64)
                     self._trim()
                 return
-        self.items.append((value, wall, seq64))
+        self.items.append((value, t, seq64))
         self._trim()
 
     def _trim(self) -> None:
@@ -88,9 +89,11 @@ class Worst:
         if len(self.items) == self.k:
             self.floor = self.items[-1][0]
 
-    def summary(self) -> list[dict[str, float | int]]:
-        """Largest first: ``ms``, ``wall`` (s since the epoch), ``seq64``."""
-        return [{"ms": round(v * 1e3, 3), "wall": round(w, 4), "seq64": q}
+    def summary(self, wall_offset: float | None = None) -> list[dict[str, float | int]]:
+        """Largest first: ``ms``, ``wall`` (s since the epoch: loop time + ``wall_offset``,
+        by default time.time() - time.monotonic() now), ``seq64``."""
+        off = time.time() - time.monotonic() if wall_offset is None else wall_offset
+        return [{"ms": round(v * 1e3, 3), "wall": round(w + off, 4), "seq64": q}
                 for v, w, q in sorted(self.items, reverse=True)]
 
 
