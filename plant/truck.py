@@ -424,7 +424,11 @@ class TruckPlant:
         n = rows.shape[0]
         s, f, lateral, braking = self._start(exc, state0)
         S = np.empty((n, N_PLANT_STATES))
-        changes: list[tuple[int, np.ndarray]] = [(0, self._cmd.copy())]
+        # commands held per sample, written as they change (one slice per change, in the
+        # step's own time): building them from a list of changes at the end cost ~3 ms per
+        # 30 s of 5 ms commands, a burst at every segment switch of a real-time plant node
+        CMD = np.empty((n, 4))
+        k_cmd, cmd = 0, self._cmd.copy()  # the command held from sample k_cmd on
         h2, h6, h24 = 0.5 * h, h / 6.0, h / 24.0
         last = n - 1
         k = 0
@@ -474,7 +478,8 @@ class TruckPlant:
                 before = self._cmd
                 hook(k, s)
                 if self._cmd is not before:
-                    changes.append((k, self._cmd.copy()))
+                    CMD[k_cmd:k] = cmd
+                    k_cmd, cmd = k, self._cmd.copy()
             S[k] = s
             em = rows[k + 1]
             k1 = f(s, rows[k])
@@ -489,7 +494,8 @@ class TruckPlant:
             before = self._cmd
             hook(k, s)
             if self._cmd is not before:
-                changes.append((k, self._cmd.copy()))
+                CMD[k_cmd:k] = cmd
+                k_cmd, cmd = k, self._cmd.copy()
         S[k] = s
         if k < last:  # odd number of intervals: one final half step, midpoint input averaged
             hh = 0.5 * h
@@ -499,9 +505,7 @@ class TruckPlant:
             k3 = f(s + 0.5 * hh * k2, em)
             k4 = f(s + hh * k3, rows[k + 1])
             S[k + 1] = s + hh / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
-        CMD = np.empty((n, 4))
-        for (k0, c), (k1_, _) in zip(changes, changes[1:] + [(n, None)], strict=True):
-            CMD[k0:k1_] = c
+        CMD[k_cmd:] = cmd
         return RawRun(states=S, commands=CMD, rows=rows)
 
     def _start(self, exc: Excitation, state0: np.ndarray | None):

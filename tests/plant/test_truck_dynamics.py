@@ -366,3 +366,33 @@ def test_bpillar_acceleration_is_the_second_derivative_of_its_position():
         a, b = tr.cab_acc[inner, axis], acc_fd[inner, axis]
         assert np.sqrt(np.mean((a - b) ** 2)) < 0.02 * np.sqrt(np.mean(b ** 2)), axis
     assert np.sqrt(np.mean(tr.cab_acc[:, 2] ** 2)) > 0.1  # the bump did shake the cab
+
+
+def test_simulate_records_each_command_held_from_the_sample_it_was_set():
+    """The hook sets commands at irregular integration points (some 5 ms cycles none, one at
+    k = 0, one fail-safe NaN, the last at the final point): raw.commands holds each one from
+    its sample to the next change, built here independently sample by sample."""
+    plant = TruckPlant(P, "semi-active")
+    exc = excitation(bump_fn(0.02), 0.5)
+    rng = np.random.default_rng(11)
+    n = exc.t.size
+    set_at: dict[int, np.ndarray] = {}
+    for k in range(0, n, 2):
+        if k == 0 or k == n - 1 or rng.random() < 0.3:
+            set_at[k] = rng.uniform(-3000.0, 3000.0, 4)
+    nan_k = sorted(set_at)[3]
+    set_at[nan_k] = np.array([np.nan, 100.0, np.nan, -50.0])
+
+    def hook(k, s):
+        if k in set_at:
+            plant.set_command(set_at[k])
+
+    raw = plant.simulate(exc, hook=hook)
+    expect = np.empty((n, 4))
+    held = None
+    for k in range(n):
+        if k in set_at:
+            held = set_at[k]
+        expect[k] = held
+    assert raw.commands.shape == (n, 4)
+    np.testing.assert_array_equal(raw.commands, expect)  # NaN where the fail-safe law holds
