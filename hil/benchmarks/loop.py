@@ -9,8 +9,12 @@ Latency is split into receive (first frame to the complete state picked up by th
 cycle (from there to the command on the bus). Also reported: solver time in the worker,
 request-to-answer round trip and its IPC overhead
 (round trip minus solve), deadline misses and fallbacks. The passive controller is the baseline
-of the same run (ratios). The source runs in the daemon's process (virtual bus), at SCHED_FIFO
-priority + 1 in the FIFO runs.
+of the same run (ratios), and so is the machine's floor (``--floor``, default on): the same
+source and bus answered by a bare echo, without and with a solver-process round trip
+(hil/benchmarks/wakeup_floor.py), which says how much of each case's latency is the machine's
+wake-ups and syscalls and how much the daemon's own work. The source runs in the daemon's
+process (virtual bus; ``--source process``: its own), at SCHED_FIFO priority + 1 in the FIFO
+runs.
 """
 
 from __future__ import annotations
@@ -57,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="socketcan back end of the daemon's and the source's bus (dbc.bus."
                         "open_bus backend; both: side by side; other interfaces: python-can)")
     p.add_argument("--channel", default=None, help="channel (default: a fresh virtual one)")
+    p.add_argument("--floor", choices=("on", "off"), default="on",
+                   help="on: also the machine's floor on the same source and bus, a bare echo "
+                        "without and with a solver-process round trip (hil/benchmarks/"
+                        "wakeup_floor.py), and each case's latency against it (default on)")
     p.add_argument("--pin", choices=("off", "on", "both"), default="off",
                    help="on: the loop and its solver on the last CPU (realtime.cpu_affinity, "
                         "worker_cpu_affinity), the state source on the first (default off)")
@@ -172,6 +180,86 @@ def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, time
     bus.shutdown()
 
 
+class _Source:
+    """The state source of one case and the bus its answerer reads: ``thread`` sends from the
+    calling thread (``drive``) on ``interface``; ``process`` from a process of its own over a
+    socket pair (``_source_process``). ``sched``, ``first``, ``last``: per state, when it was
+    due, its first and its last frame sent (CLOCK_MONOTONIC)."""
+
+    def __init__(self, source: str, n: int, fifo: bool, priority: int,
+                 cpus: tuple[int, int] | None, interface: str, channel: str,
+                 backend: str) -> None:
+        from dbc.bus import open_bus
+        from dbc.codec import Codec
+
+        self.n, self.fifo, self.priority, self.cpus = n, fifo, priority, cpus
+        self.proc = None
+        self.frames: list[list[can.Message]] = []
+        self.last_id = _states(1, Codec())[0][-1].arbitration_id
+        if source == "process":
+            ctx = mp.get_context("spawn")
+            a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            self.bus: can.BusABC = SocketPairBus(a)
+            self._times = ctx.Array("d", 3 * n, lock=False)
+            ready, self._go = ctx.Event(), ctx.Event()
+            self.proc = ctx.Process(target=_source_process, daemon=True, args=(
+                b, n, min(priority + 1, 99) if fifo else None, self._times, ready, self._go,
+                None if cpus is None else cpus[0]))
+            self.proc.start()
+            b.close()
+            ready.wait(60)
+        else:
+            self.frames = _states(n, Codec())
+            self.bus = open_bus(interface, channel, backend=backend)
+            self._src = open_bus(interface, channel, backend=backend)
+        self.sched = np.full(n, np.nan)
+        self.first = np.full(n, np.nan)
+        self.last = np.full(n, np.nan)
+
+    def drive(self, seconds: float) -> None:
+        """Send the n states at 5 ms (absolute schedule) after a 0.2 s settle, and return
+        when they are out; a thread source runs in the calling thread, at the loop's
+        SCHED_FIFO priority + 1 in the FIFO cases and on the first CPU when pinned."""
+        src_fifo = False
+        own_cpus = os.sched_getaffinity(0)
+        if self.cpus is not None and self.proc is None:
+            os.sched_setaffinity(0, {self.cpus[0]})  # this thread is the source
+        if self.fifo and self.proc is None:
+            src_fifo = try_sched_fifo(min(self.priority + 1, 99))
+        try:
+            time.sleep(0.2)
+            if self.proc is not None:
+                self._go.set()
+                self.proc.join(seconds + 30)
+                tt = np.frombuffer(self._times, dtype=float).reshape(self.n, 3)
+                self.sched[:], self.first[:], self.last[:] = tt[:, 0], tt[:, 1], tt[:, 2]
+            t0 = time.monotonic() + 0.01
+            for k, msgs in enumerate(self.frames):
+                t_k = t0 + k * 0.005
+                d = t_k - time.monotonic()
+                if d > 0:
+                    time.sleep(d)
+                self.sched[k], self.first[k] = t_k, time.monotonic()
+                for m in msgs:
+                    self._src.send(m)
+                self.last[k] = time.monotonic()
+                while self._src.recv(0.0) is not None:
+                    pass
+            time.sleep(0.05)
+        finally:
+            if src_fifo:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            if self.cpus is not None and self.proc is None:
+                os.sched_setaffinity(0, own_cpus)
+
+    def close(self) -> None:
+        if self.proc is None:
+            self._src.shutdown()
+        elif self.proc.is_alive():
+            self.proc.kill()
+        self.bus.shutdown()
+
+
 def _pct(x) -> dict:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -197,8 +285,6 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     from controller.daemon.main import worker_spec
     from controller.daemon.wire import DbcWire
     from controller.daemon.worker import make_worker
-    from dbc.bus import open_bus
-    from dbc.codec import Codec
     from plant.params import load_params
 
     ch = channel or f"bench-loop-{os.getpid()}-{next(_channels)}"
@@ -215,77 +301,26 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     })
     n = int(round(seconds / 0.005))
     log = JsonLog("error")
-    proc = None
-    if source == "process":
-        ctx = mp.get_context("spawn")
-        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        bus: can.BusABC = SocketPairBus(a)
-        times = ctx.Array("d", 3 * n, lock=False)
-        ready, go = ctx.Event(), ctx.Event()
-        proc = ctx.Process(target=_source_process, daemon=True, args=(
-            b, n, min(priority + 1, 99) if fifo else None, times, ready, go,
-            None if cpus is None else cpus[0]))
-        proc.start()
-        b.close()
-        ready.wait(60)
-    else:
-        frames = _states(n, Codec())
-        bus = open_bus(interface, ch, backend=backend)
-        src = open_bus(interface, ch, backend=backend)
+    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend)
     worker = make_worker(cfg, worker_spec(cfg))
     worker.start(wait=cfg.timing.worker_start_timeout)
-    loop = ControlLoop(cfg, bus, DbcWire(), worker, load_params(), log)
+    loop = ControlLoop(cfg, src.bus, DbcWire(), worker, load_params(), log)
     recs: list[tuple] = []
     loop.on_command = lambda msg, r: recs.append(
         (r["t_arrival"], r["t_sent"], r["solve"], r.get("roundtrip", np.nan), r["deadline"],
          r["t_start"], r["solve_cpu"], r["seq64"], r.get("t_drained", np.nan),
          r.get("t_request", np.nan), r.get("t_answer", np.nan), r["reason"]))
-    # the source's own timing per state: scheduled, first frame sent, last frame sent
-    sched = np.full(n, np.nan)
-    first = np.full(n, np.nan)
-    last = np.full(n, np.nan)
     summary: dict = {}
     th = threading.Thread(target=lambda: summary.update(loop.run()), daemon=True)
     th.start()
-    src_fifo = False
-    own_cpus = os.sched_getaffinity(0)
-    if cpus is not None and proc is None:
-        os.sched_setaffinity(0, {cpus[0]})  # this thread is the source
-    if fifo and proc is None:
-        src_fifo = try_sched_fifo(min(priority + 1, 99))
     try:
-        time.sleep(0.2)
-        if proc is not None:
-            go.set()
-            proc.join(seconds + 30)
-            tt = np.frombuffer(times, dtype=float).reshape(n, 3)
-            sched[:], first[:], last[:] = tt[:, 0], tt[:, 1], tt[:, 2]
-        t0 = time.monotonic() + 0.01
-        for k, msgs in enumerate(frames if proc is None else []):
-            t_k = t0 + k * 0.005
-            d = t_k - time.monotonic()
-            if d > 0:
-                time.sleep(d)
-            sched[k], first[k] = t_k, time.monotonic()
-            for m in msgs:
-                src.send(m)
-            last[k] = time.monotonic()
-            while src.recv(0.0) is not None:
-                pass
-        time.sleep(0.05)
+        src.drive(seconds)
     finally:
-        if src_fifo:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        if cpus is not None and proc is None:
-            os.sched_setaffinity(0, own_cpus)
         loop.request_stop("bench")
         th.join(10)
-        if proc is None:
-            src.shutdown()
-        elif proc.is_alive():
-            proc.kill()
-        bus.shutdown()
+        src.close()
         log.close()
+    sched, first, last = src.sched, src.first, src.last
     arr = np.array([r[:11] for r in recs], dtype=float) if recs else np.zeros((0, 11))
     ks = arr[:, 7].astype(int)
     ok = (ks >= 0) & (ks < n)
@@ -309,6 +344,8 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
         "affinity": summary.get("affinity"),
         "sched_fifo": bool(summary.get("sched_fifo")), "cycles": len(recs), "states_sent": n,
         "latency": _pct(lat), "period": _pct(period), "solve": _pct(arr[:, 2]),
+        # the floor's definition (source's first frame sent -> command on the bus), to compare
+        "latency_from_source": _pct(sub[:, 1] - first[ks]),
         # cycles that asked the solver and got its answer in time (degraded cycles answer
         # passive without asking and are faster: a loaded run would look better than it is)
         "latency_solved": _pct(lat[np.isfinite(arr[:, 2])]),
@@ -336,6 +373,44 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     }
 
 
+def run_floor_case(pipe: bool, fifo: bool, seconds: float, priority: int, interface: str,
+                   channel: str | None, source: str = "thread", backend: str = "raw",
+                   pin: bool = False) -> dict:
+    """The machine's floor for the same source and bus (hil/benchmarks/wakeup_floor.py): a
+    bare echo answers each state's last frame (``pipe``: after a round trip to a child
+    process, as the daemon's to its solver). Same keys as a daemon case where they apply."""
+    from hil.benchmarks.wakeup_floor import Echo
+
+    ch = channel or f"bench-floor-{os.getpid()}-{next(_channels)}"
+    cpus = pin_cpus() if pin else None
+    n = int(round(seconds / 0.005))
+    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend)
+    echo = Echo(src.bus, n, src.last_id, pipe, priority if fifo else None,
+                None if cpus is None else cpus[1])
+    echo.start()
+    try:
+        src.drive(seconds)
+    finally:
+        echo.stop()
+        src.close()
+    ok = np.isfinite(echo.sent)
+    lat = echo.sent - src.first
+    return {
+        "controller": "floor+pipe" if pipe else "floor", "sched_fifo_requested": fifo,
+        "speculative": True, "executor": "echo", "source": source,
+        "backend": ("socketpair" if source == "process" else
+                    backend if interface == "socketcan" else "python-can"),
+        "busy_poll_ms": 0.0,
+        "pinned": None if cpus is None else {"source_cpu": cpus[0], "daemon_cpu": cpus[1]},
+        "sched_fifo": echo.sched_fifo, "cycles": int(ok.sum()), "states_sent": n,
+        "latency": _pct(lat), "latency_from_source": _pct(lat),
+        "period": _pct(np.diff(echo.sent[ok])),
+        "pickup": _pct(echo.got - src.last), "roundtrip": _pct(echo.roundtrip),
+        "source_burst": _pct(src.last - src.first), "source_late": _pct(src.first - src.sched),
+        "over_deadline": int(np.sum(lat[ok] > 0.004)), "fallbacks": {}, "deadline_ms": 4.0,
+    }
+
+
 def run(args: argparse.Namespace) -> dict:
     from controller.daemon.config import INLINE_CONTROLLERS
 
@@ -353,8 +428,17 @@ def run(args: argparse.Namespace) -> dict:
     be_arg = getattr(args, "backend", "both")
     backends = (("raw", "python-can") if be_arg == "both" else (be_arg,)) \
         if args.interface == "socketcan" else ("python-can",)
+    floor = getattr(args, "floor", "on") == "on"
     cases = []
     for fifo in fifos:
+        if floor:  # the machine's floor first, for every source / pinning / back end of the block
+            for srck in sources:
+                for pn in pins:
+                    for be in (backends if srck == "thread" else backends[:1]):
+                        for pipe in (False, True):
+                            cases.append(run_floor_case(pipe, fifo, args.seconds,
+                                                        args.priority, args.interface,
+                                                        args.channel, srck, be, pn))
         for spec in specs:
             for name in names:
                 for ex in execs:
@@ -373,11 +457,27 @@ def run(args: argparse.Namespace) -> dict:
         return (c["sched_fifo_requested"], c["speculative"], c["source"], c["busy_poll_ms"],
                 c["backend"], bool(c.get("pinned")))
 
+    def floor_key(c, pipe):
+        return (c["sched_fifo_requested"], c["source"], c["backend"], bool(c.get("pinned")),
+                pipe)
+
     base = {key(c): c for c in cases if c["controller"] == "passive"}
+    floors = {floor_key(c, c["controller"] == "floor+pipe"): c for c in cases
+              if c["executor"] == "echo"}
     for c in cases:
+        if c["executor"] == "echo":
+            continue
         b = base.get(key(c))
         if b and c is not b and b["latency"].get("p99_ms") and c["latency"].get("p99_ms"):
             c["latency_p99_vs_passive"] = c["latency"]["p99_ms"] / b["latency"]["p99_ms"]
+        # against the floor of the same transport: with a solver process, the one with a pipe
+        f = floors.get(floor_key(c, c["executor"] == "process"))
+        mine = c.get("latency_from_source", {})
+        if f and mine.get("n") and f["latency"].get("n"):
+            c["floor"] = f["controller"]
+            for q in ("p50", "p99"):
+                c[f"latency_{q}_vs_floor"] = mine[f"{q}_ms"] / f["latency"][f"{q}_ms"]
+            c["latency_p99_over_floor_ms"] = mine["p99_ms"] - f["latency"]["p99_ms"]
     return report
 
 
@@ -385,7 +485,7 @@ def format_report(r: dict) -> str:
     lines = [f"daemon loop timing, {r['seconds']:g} s per case on {r['interface']} "
              f"({r['machine']}, {r['date']}); fifo: SCHED_FIFO (den. = denied), +s: "
              "speculative request",
-             f"{'controller':<10} {'fifo':<5} {'what':<10} {'p50':>8} {'p99':>8} {'p99.9':>8} "
+             f"{'controller':<10} {'fifo':<5} {'what':<19} {'p50':>8} {'p99':>8} {'p99.9':>8} "
              f"{'max':>8}  ms"]
     for c in r["cases"]:
         fifo = "yes" if c["sched_fifo"] else ("den." if c["sched_fifo_requested"] else "no")
@@ -395,7 +495,8 @@ def format_report(r: dict) -> str:
                      f"{c.get('busy_poll_ms', 0):g} ms, bus back end {c.get('backend', '?')}"
                      + (f", pinned: source CPU {c['pinned']['source_cpu']}, daemon CPU "
                         f"{c['pinned']['daemon_cpu']}" if c.get("pinned") else ""))
-        for what in ("latency", "latency_solved", "receive", "source_burst", "pickup",
+        for what in ("latency", "latency_from_source", "latency_solved", "receive",
+                     "source_burst", "pickup",
                      "pickup_read", "decode", "cycle", "cycle_pre", "roundtrip", "cycle_post",
                      "period", "solve", "solve_cpu", "ipc_overhead", "source_late"):
             if what not in c:
@@ -403,11 +504,15 @@ def format_report(r: dict) -> str:
             d = c[what]
             if not d.get("n"):
                 continue
-            lines.append(f"{c['controller']:<10} {fifo:<5} {what:<10} {d['p50_ms']:8.3f} "
+            lines.append(f"{c['controller']:<10} {fifo:<5} {what:<19} {d['p50_ms']:8.3f} "
                          f"{d['p99_ms']:8.3f} {d['p999_ms']:8.3f} {d['max_ms']:8.3f}")
         fb = ", ".join(f"{k}={v}" for k, v in sorted(c["fallbacks"].items())) or "none"
         extra = (f", p99 latency x{c['latency_p99_vs_passive']:.2f} vs passive"
                  if "latency_p99_vs_passive" in c else "")
+        if "latency_p99_vs_floor" in c:
+            extra += (f", latency from source x{c['latency_p50_vs_floor']:.2f} (p50) / "
+                      f"x{c['latency_p99_vs_floor']:.2f} (p99) vs {c['floor']}, p99 "
+                      f"{c['latency_p99_over_floor_ms']:+.3f} ms over it")
         lines.append(f"{'':<10} {'':<5} cycles {c['cycles']}/{c['states_sent']}, over the "
                      f"{c['deadline_ms']:g} ms deadline {c['over_deadline']}, fallbacks: {fb}"
                      f"{extra}")

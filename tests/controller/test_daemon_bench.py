@@ -9,7 +9,7 @@ from hil.benchmarks import loop as bench
 
 def test_bench_loop_short_run_report():
     args = argparse.Namespace(seconds=0.5, controllers="passive", fifo="off", priority=50,
-                              interface="virtual", channel=None, speculative="on")
+                              floor="off", interface="virtual", channel=None, speculative="on")
     report = bench.run(args)
     (case,) = report["cases"]
     assert case["controller"] == "passive" and case["states_sent"] == 100
@@ -31,8 +31,8 @@ def test_bench_loop_short_run_report():
 
 def test_bench_loop_executor_all_adds_inline_only_where_allowed():
     args = argparse.Namespace(seconds=0.3, controllers="passive,constant", fifo="off",
-                              priority=50, interface="virtual", channel=None, speculative="on",
-                              executor="all", source="thread", busy_poll="0")
+                              floor="off", priority=50, interface="virtual", channel=None,
+                              speculative="on", executor="all", source="thread", busy_poll="0")
     cases = bench.run(args)["cases"]
     got = {(c["controller"], c["executor"]) for c in cases}
     assert got == {(n, e) for n in ("passive", "constant") for e in ("process", "thread",
@@ -45,7 +45,7 @@ def test_bench_loop_source_in_its_own_process_and_thread_executor():
     """--source process: the states come from another process over a socket pair (no shared
     GIL); --executor thread; the report splits receive into source burst and pickup."""
     args = argparse.Namespace(seconds=0.5, controllers="passive", fifo="off", priority=50,
-                              interface="virtual", channel=None, speculative="on",
+                              floor="off", interface="virtual", channel=None, speculative="on",
                               executor="thread", source="process", busy_poll="0")
     (case,) = bench.run(args)["cases"]
     assert case["source"] == "process" and case["executor"] == "thread"
@@ -68,7 +68,7 @@ def test_bench_loop_pin_puts_the_loop_and_the_source_on_cpus_of_their_own():
     if cpus is None:
         pytest.skip(f"--pin needs two CPUs, this one may use {sorted(os.sched_getaffinity(0))}")
     args = argparse.Namespace(seconds=0.3, controllers="passive", fifo="off", priority=50,
-                              interface="virtual", channel=None, speculative="on",
+                              floor="off", interface="virtual", channel=None, speculative="on",
                               executor="inline", source="process", busy_poll="0", pin="both")
     free, pinned = bench.run(args)["cases"]
     assert free["pinned"] is None and len(free["affinity"]) == len(os.sched_getaffinity(0))
