@@ -20,6 +20,7 @@ fallback; the first second after start is warm-up and is not measured.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -37,6 +38,7 @@ from dbc.codec import Codec, CommandMode, DamperMode
 from dbc.logs import read_messages
 from hil.audit import audit_log, audit_messages, force_tolerance
 from hil.soak import _wait_for_frame, rig_env
+from hil.stall_canary import CanaryReport, StallCanary
 from tests.conftest import require_vcan
 
 pytestmark = pytest.mark.vcan
@@ -154,18 +156,30 @@ class Rig:
                     p.wait(5)
 
 
-# Inside User-Mode Linux the two timing checks (every cycle answered by its deadline, jitter
-# bounds; the short soak's verdict) run for real but are expected to fail now and then: the
-# rig's processes share one guest CPU on a shared host, and a stall of the guest longer than
-# the 45 ms answer window leaves a cycle unanswered (docs/soak.md: 10-minute UML soaks pass,
-# and fail on such stalls). Not strict: an XPASS shows when it fits. On a host with SocketCAN
-# they must pass. So is the slow/blocking check, whose bounds are per injected cycle. Every other
-# behaviour check (passivity, matching, watchdogs, latch, fail-safe, recovery) is strict
-# everywhere, UML included.
-uml_daemon_lag = pytest.mark.xfail(
-    os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml", strict=False,
-    reason="UML: the rig's processes share one guest CPU on a shared host and stall now and "
-           "then (docs/soak.md); the timing check runs and reports")
+# The timing checks (every cycle answered by its deadline, jitter bounds; the slow/blocking
+# solves' per-cycle bounds; the short soak's verdict) are strict everywhere. Inside User-Mode
+# Linux the rig's processes share one guest CPU that the host may stop running now and then
+# (docs/soak.md: the same code passes an hour on a quiet host and fails on one with steal
+# bursts), so there a stall canary (hil/stall_canary.py: a top-priority process that only wakes
+# every 5 ms) runs beside the rig: a timing failure while the canary saw the guest stop is the
+# machine's, reported as an expected failure that names the stall; a timing failure while it
+# did not is a real failure. Every behaviour check (passivity, matching, watchdogs, latch,
+# fail-safe, recovery) is strict everywhere with no such exception.
+UML = os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml"
+
+
+@contextlib.contextmanager
+def machine_judged(canary: CanaryReport | None, t0: float, t1: float):
+    """Timing assertions inside are strict, except in UML when the canary saw the guest stop
+    within the measured window [t0, t1] (wall s, the bus log's clock): start-up (process
+    spawns, which stall UML's non-preemptible guest kernel by up to ~15 ms even on a quiet
+    host) does not count."""
+    try:
+        yield
+    except (AssertionError, KeyError) as exc:  # KeyError: a state with no answer at all
+        if UML and canary is not None and canary.machine_stalled(t0, t1):
+            pytest.xfail(f"the UML guest stopped during the run ({canary.describe()}): {exc}")
+        raise
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
@@ -249,27 +263,33 @@ def applied_never_active(plant: dict) -> None:
 def realtime_run(tmp_path_factory):
     """One 6 s real-time skyhook run (plant, daemon, recorder), judged by the two tests below:
     what must hold anywhere (passivity, one-to-one matching) and the timing."""
-    r = Rig(tmp_path_factory.mktemp("realtime"), require_vcan("vcan0"))
+    tmp = tmp_path_factory.mktemp("realtime")
+    r = Rig(tmp, require_vcan("vcan0"))
     try:
-        r.start_daemon("skyhook")
-        r.start_recorder()
-        plant = r.plant(duration=6.0, settle=1.0)
-        aud, daemon = finish(r)
+        with StallCanary(tmp / "canary.json") as canary:
+            r.start_daemon("skyhook")
+            r.start_recorder()
+            plant = r.plant(duration=6.0, settle=1.0)
+            aud, daemon = finish(r)
     finally:
         r.close()
-    return aud, daemon, plant
+    return aud, daemon, plant, canary.report
 
 
 def test_realtime_run_every_command_passive_and_matched(realtime_run):
-    aud, _, plant = realtime_run
+    aud, _, plant, _ = realtime_run
     assert_passive_and_matched(aud, plant)
     applied_never_active(plant)
     assert aud.summary["states"] == plant["states_sent"] >= 1395  # the plant slips, never skips
 
 
-@uml_daemon_lag
 def test_realtime_run_answered_on_time_with_bounded_jitter(realtime_run):
-    aud, daemon, plant = realtime_run
+    aud, daemon, plant, canary = realtime_run
+    with machine_judged(canary, aud.state_times[0] + WARMUP, aud.state_times[-1]):
+        _answered_on_time_with_bounded_jitter(aud, daemon, plant)
+
+
+def _answered_on_time_with_bounded_jitter(aud, daemon, plant) -> None:
     s = aud.summary
     assert s["unanswered_states"] == 0, f"{s['violations']}{_env(plant)}"
     assert_answered_by_deadline_or_fallback(aud)
@@ -327,16 +347,23 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
 
 
 # -- deadline fallback on injected slow solves ------------------------------------------------
-@uml_daemon_lag  # its bounds are per cycle: a UML stall at one of the 4 cycles fails it
 def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
     slow, block = [300, 301, 450], 600
-    rig.start_daemon("skyhook", config={"testing": {"slow_seqs": slow, "slow_s": 0.008,
-                                                    "block_seqs": [block], "block_s": 0.05}})
-    rig.start_recorder()
-    plant = rig.plant(duration=3.5, settle=0.5)
-    aud, daemon = finish(rig)
+    with StallCanary(rig.tmp / "canary.json") as canary:
+        rig.start_daemon("skyhook", config={"testing": {"slow_seqs": slow, "slow_s": 0.008,
+                                                        "block_seqs": [block],
+                                                        "block_s": 0.05}})
+        rig.start_recorder()
+        plant = rig.plant(duration=3.5, settle=0.5)
+        aud, daemon = finish(rig)
     assert_passive_and_matched(aud, plant)
     applied_never_active(plant)
+    # its bounds are per cycle: a UML stall at one of the 4 cycles fails them
+    with machine_judged(canary.report, aud.state_times[0], aud.state_times[-1]):
+        _fell_back_at_the_deadline(aud, daemon, slow, block)
+
+
+def _fell_back_at_the_deadline(aud, daemon, slow: list[int], block: int) -> None:
     by_state = {r.state_n: r for r in aud.records if r.state_n is not None}
     asked = 0
     for n in slow + [block]:
@@ -506,15 +533,17 @@ def short_soak(tmp_path_factory):
     # inside UML the daemon runs the generated C MPC (docs/soak.md: the Python MPC and its
     # solver process do not fit UML's one CPU beside the plant); elsewhere the Python MPC
     ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
-    r = subprocess.run(CLI + ["soak", "--duration", dur, "--controller", ctrl, "--log",
-                              str(log), "--json"], capture_output=True, text=True, timeout=900)
+    with StallCanary(tmp / "canary.json") as canary:
+        r = subprocess.run(CLI + ["soak", "--duration", dur, "--controller", ctrl, "--log",
+                                  str(log), "--json"], capture_output=True, text=True,
+                           timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
-    return r.returncode, json.loads(r.stdout), log
+    return r.returncode, json.loads(r.stdout), log, canary.report
 
 
 @pytest.mark.slow
 def test_short_soak_log_audit_reproduces_the_soak_counts(short_soak):
-    _, rep, log = short_soak
+    _, rep, log, _ = short_soak
     # the recorder's own counts: every frame it read is a line of the log
     assert rep["recorder_frames"] == log.read_bytes().count(b"\n") > 0
     assert isinstance(rep["recorder_dropped"], int)
@@ -533,11 +562,12 @@ def test_short_soak_log_audit_reproduces_the_soak_counts(short_soak):
 
 
 @pytest.mark.slow
-@uml_daemon_lag
 def test_short_soak_on_vcan0_passes_its_verdict(short_soak):
-    code, rep, _ = short_soak
-    assert rep["verdict"]["ok"], rep["verdict"]["problems"]
-    assert code == 0
+    code, rep, _, canary = short_soak
+    t0 = rep["plant"]["wall_start"]
+    with machine_judged(canary, t0 + rep["config"]["warmup"], t0 + rep["plant"]["wall_s"]):
+        assert rep["verdict"]["ok"], rep["verdict"]["problems"]
+        assert code == 0
 
 
 @pytest.mark.slow

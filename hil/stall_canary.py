@@ -1,0 +1,156 @@
+"""A machine-stall canary: tells a stall of the whole machine from a slow controller.
+
+A tiny process at the top SCHED_FIFO priority (80: above the rig's tasks and the softirq
+threads at 70 that ``truck-hil vcan-run`` sets up in UML) wakes every ``period`` on an absolute
+schedule and records how late each wake-up was. It needs almost no CPU, so on a healthy machine
+it is never late by more than a scheduler tick; if it is late by milliseconds, nothing below it
+could run either: the machine (a User-Mode Linux guest that its host did not run, a VM whose
+vCPU was stolen) stopped. The rig's timing checks use it to name the cause of a failure: a
+timing bound missed while the canary saw the machine stop is the machine's; missed while it did
+not, the rig's own (a real failure).
+
+    python -m hil.stall_canary OUT.json [--period 0.002] [--priority 80]
+
+runs until SIGTERM / SIGINT, then writes its report to OUT.json (``StallCanary`` does this for
+a ``with`` block). Lateness is wall time on CLOCK_MONOTONIC, reported in ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PERIOD_S = 0.005  # s between wake-ups: two syscalls each, ~1-2 % of UML's one CPU (21 us each)
+PRIORITY = 80  # SCHED_FIFO, above the rig (<= 60) and the softirq threads (70)
+REPORT_LATE_S = 0.002  # s: wake-ups later than this are listed (time, lateness)
+MAX_LISTED = 2000
+# a machine stall: one wake-up this late, or this fraction of the window lost in late ones
+STALL_MAX_S = 0.010
+STALL_FRACTION = 0.01
+
+
+def main(argv: list[str] | None = None) -> int:  # pragma: no cover - runs as its own process
+    ap = argparse.ArgumentParser(prog="python -m hil.stall_canary")
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--period", type=float, default=PERIOD_S)
+    ap.add_argument("--priority", type=int, default=PRIORITY)
+    a = ap.parse_args(argv)
+    stop = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.append(1))
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.priority))
+        fifo = True
+    except (OSError, AttributeError):
+        fifo = False
+    t0 = time.monotonic()
+    wall0 = time.time() - t0
+    t_next = t0 + a.period
+    now = t0
+    n = 0
+    late_max = 0.0
+    late_sum = 0.0  # s lost in wake-ups later than REPORT_LATE_S
+    listed: list[tuple[float, float]] = []
+    print("ready", flush=True)
+    while not stop:
+        d = t_next - now  # (the previous wake-up's clock: one clock read per wake-up)
+        if d > 0:
+            time.sleep(d)
+        now = time.monotonic()
+        late = now - t_next
+        n += 1
+        if late > late_max:
+            late_max = late
+        if late > REPORT_LATE_S:
+            late_sum += late
+            if len(listed) < MAX_LISTED:
+                listed.append((round(wall0 + now, 4), round(late * 1e3, 3)))
+        t_next += a.period
+        if now > t_next:  # re-base after a stall: one late wake-up, not a burst
+            t_next = now + a.period
+    t1 = time.monotonic()
+    a.out.write_text(json.dumps({
+        "period_s": a.period, "priority": a.priority, "sched_fifo": fifo,
+        "wall_start": wall0 + t0, "wall_end": wall0 + t1, "wakeups": n,
+        "late_max_ms": late_max * 1e3, "late_sum_ms": late_sum * 1e3,
+        "late_over_ms": REPORT_LATE_S * 1e3, "late": listed}))
+    return 0
+
+
+@dataclass
+class CanaryReport:
+    """What the canary saw: its largest lateness, the time lost in late wake-ups, and each
+    late wake-up as (wall time s, lateness ms)."""
+
+    sched_fifo: bool
+    wall_start: float
+    wall_end: float
+    wakeups: int
+    late_max_ms: float
+    late_sum_ms: float
+    late: list[tuple[float, float]] = field(default_factory=list)
+
+    def stalls(self, t0: float = 0.0, t1: float = float("inf")) -> list[tuple[float, float]]:
+        """Late wake-ups (wall s, ms) within [t0, t1]."""
+        return [(t, ms) for t, ms in self.late if t0 <= t <= t1]
+
+    def machine_stalled(self, t0: float | None = None, t1: float | None = None) -> bool:
+        """The machine stopped within [t0, t1] (default: the canary's whole run): one wake-up
+        later than STALL_MAX_S, or more than STALL_FRACTION of the window lost in late ones."""
+        a = self.wall_start if t0 is None else t0
+        b = self.wall_end if t1 is None else t1
+        late = [ms for _, ms in self.stalls(a, b)]
+        window_ms = max(b - a, 1e-9) * 1e3
+        return bool(late) and (max(late) >= STALL_MAX_S * 1e3
+                               or sum(late) >= STALL_FRACTION * window_ms)
+
+    def describe(self) -> str:
+        worst = sorted(self.late, key=lambda x: -x[1])[:3]
+        return (f"stall canary (SCHED_FIFO {'yes' if self.sched_fifo else 'no'}, "
+                f"{self.wakeups} wake-ups): latest {self.late_max_ms:.1f} ms, "
+                f"{self.late_sum_ms:.0f} ms lost in {len(self.late)} late wake-ups, worst at "
+                + ", ".join(f"{t:.2f} ({ms:.1f} ms)" for t, ms in worst))
+
+
+class StallCanary:
+    """Run the canary process for a ``with`` block; ``report`` is set on exit."""
+
+    def __init__(self, out: Path, period: float = PERIOD_S, priority: int = PRIORITY) -> None:
+        self.out = Path(out)
+        self.cmd = [sys.executable, "-m", "hil.stall_canary", str(self.out), "--period",
+                    str(period), "--priority", str(priority)]
+        self.proc: subprocess.Popen | None = None
+        self.report: CanaryReport | None = None
+
+    def __enter__(self) -> StallCanary:
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        if self.proc.stdout.readline().strip() != "ready":
+            self.proc.kill()
+            raise RuntimeError(f"the stall canary did not start: {' '.join(self.cmd)}")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+        if self.out.exists():
+            d = json.loads(self.out.read_text())
+            self.report = CanaryReport(d["sched_fifo"], d["wall_start"], d["wall_end"],
+                                       d["wakeups"], d["late_max_ms"], d["late_sum_ms"],
+                                       [tuple(x) for x in d["late"]])
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
