@@ -529,7 +529,9 @@ def short_soak(tmp_path_factory):
     require_vcan("vcan0")
     tmp = tmp_path_factory.mktemp("soak")
     log = tmp / "soak.log"
-    dur = os.environ.get("TRUCK_HIL_CI_SOAK", "20s")
+    # the "CI runs a short soak (a few minutes)": 2 minutes, 24 000 states (20 s
+    # before 2026-12-13 session 9); TRUCK_HIL_CI_SOAK to change
+    dur = os.environ.get("TRUCK_HIL_CI_SOAK", "2m")
     # inside UML the daemon runs the generated C MPC (docs/soak.md: the Python MPC and its
     # solver process do not fit UML's one CPU beside the plant); elsewhere the Python MPC
     ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
