@@ -220,7 +220,9 @@ def _make_soak_plant_class():
             # records of the last REALIAS_CHAIN states stay: an aliased tail can still be
             # re-attributed (PlantNode._realias) before they go into the running audit
             keep = max(cfg.max_age_cycles, delay + 2, REALIAS_CHAIN)
-            switch = array("d")  # s of wall between the last instant of a segment and the next
+            # s of wall from a segment's last instant (its exit) to the next segment's first
+            # (its hook, before it waits for its due time): the switch's own work
+            switch = array("d")
             t_last = [0.0]
             while n0 < n_total and not self.stop.is_set():
                 exc = segments[seg_i % len(segments)]
@@ -229,9 +231,15 @@ def _make_soak_plant_class():
                 t_grid = exc.t
                 t_off = n0 * cfg.period
 
-                def hook(k: int, s: np.ndarray, n0=n0, t_off=t_off, t_grid=t_grid) -> None:
+                k_join = t_grid.size - 1  # the next segment's first instant: sent there
+
+                def hook(k: int, s: np.ndarray, n0=n0, t_off=t_off, t_grid=t_grid,
+                         k_join=k_join) -> None:
                     nonlocal stopped
-                    if k % n_ctrl or stopped:
+                    # (at k_join the state is the next segment's state0: acting here too
+                    # sent that instant's state twice, a REPEATED E2E counter that degraded
+                    # the daemon for 20 cycles at every join)
+                    if k % n_ctrl or stopped or k == k_join:
                         return
                     n = n0 + k // n_ctrl
                     if n >= n_total or self.stop.is_set():

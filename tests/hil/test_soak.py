@@ -188,6 +188,10 @@ def test_quick_soak_on_the_virtual_bus_and_audit_reproduces_it(tmp_path):
     assert r.returncode == (0 if rep["verdict"]["ok"] else 1)
     # the segmented plant ran exactly duration / Ts states, one sequence across 3 segments
     assert rep["plant"]["states_sent"] == 1200 and rep["plant"]["segments"] == 3
+    # each instant is sent once, the segment joins too (the join instant went out twice, as a
+    # REPEATED E2E counter that the daemon answered with 20 recovering cycles, until 2026-12-13)
+    assert "REPEATED" not in rep["audit"]["e2e_errors"], rep["audit"]["e2e_errors"]
+    assert rep["daemon"]["input_faults"].get("repeated", 0) == 0, rep["daemon"]["input_faults"]
     assert rep["cycles"] == rep["audit"]["states"]
     # the soak's plant re-bases its clock after a stall instead of skipping states: every
     # instant's state is on the bus (trailing ones may be cut off by the log's end)
