@@ -36,6 +36,7 @@ from plant.state import N_STATES, Measurement
 
 _REQ = struct.Struct(f"<Bqqddd{N_STATES}d")  # kind, req_id, seq64, t, speed, budget, x
 _ANS = struct.Struct("<Bqqdddd" + "ddB")  # kind, req_id, seq64, u0..u3, solve_s, cpu_s, status
+REQUEST_BYTES, ANSWER_BYTES = _REQ.size, _ANS.size  # one record each way per cycle
 K_REQ, K_STOP, K_ANS, K_READY, K_FAIL = 1, 2, 3, 4, 5
 WORKER_GC_EVERY = 20  # answers between the solver process's young-generation collections
 OK, ERROR, SKIPPED = 0, 1, 2

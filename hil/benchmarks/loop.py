@@ -260,6 +260,13 @@ class _Source:
         self.bus.shutdown()
 
 
+def _transport(source: str, interface: str, backend: str, cpus) -> dict:
+    """A case's bus back end and pinning, as the report names them."""
+    return {"backend": ("socketpair" if source == "process" else
+                        backend if interface == "socketcan" else "python-can"),
+            "pinned": None if cpus is None else {"source_cpu": cpus[0], "daemon_cpu": cpus[1]}}
+
+
 def _pct(x) -> dict:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -337,10 +344,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     return {
         "controller": controller, "sched_fifo_requested": fifo, "speculative": speculative,
         "executor": summary.get("executor", executor), "source": source,
-        "backend": ("socketpair" if source == "process" else
-                    backend if interface == "socketcan" else "python-can"),
-        "busy_poll_ms": busy_poll * 1e3,
-        "pinned": None if cpus is None else {"source_cpu": cpus[0], "daemon_cpu": cpus[1]},
+        **_transport(source, interface, backend, cpus), "busy_poll_ms": busy_poll * 1e3,
         "affinity": summary.get("affinity"),
         "sched_fifo": bool(summary.get("sched_fifo")), "cycles": len(recs), "states_sent": n,
         "latency": _pct(lat), "period": _pct(period), "solve": _pct(arr[:, 2]),
@@ -379,6 +383,7 @@ def run_floor_case(pipe: bool, fifo: bool, seconds: float, priority: int, interf
     """The machine's floor for the same source and bus (hil/benchmarks/wakeup_floor.py): a
     bare echo answers each state's last frame (``pipe``: after a round trip to a child
     process, as the daemon's to its solver). Same keys as a daemon case where they apply."""
+    from controller.daemon.config import TimingConfig
     from hil.benchmarks.wakeup_floor import Echo
 
     ch = channel or f"bench-floor-{os.getpid()}-{next(_channels)}"
@@ -395,19 +400,18 @@ def run_floor_case(pipe: bool, fifo: bool, seconds: float, priority: int, interf
         src.close()
     ok = np.isfinite(echo.sent)
     lat = echo.sent - src.first
+    deadline = TimingConfig().deadline  # the daemon's default, as in its cases
     return {
         "controller": "floor+pipe" if pipe else "floor", "sched_fifo_requested": fifo,
         "speculative": True, "executor": "echo", "source": source,
-        "backend": ("socketpair" if source == "process" else
-                    backend if interface == "socketcan" else "python-can"),
-        "busy_poll_ms": 0.0,
-        "pinned": None if cpus is None else {"source_cpu": cpus[0], "daemon_cpu": cpus[1]},
+        **_transport(source, interface, backend, cpus), "busy_poll_ms": 0.0,
         "sched_fifo": echo.sched_fifo, "cycles": int(ok.sum()), "states_sent": n,
         "latency": _pct(lat), "latency_from_source": _pct(lat),
         "period": _pct(np.diff(echo.sent[ok])),
         "pickup": _pct(echo.got - src.last), "roundtrip": _pct(echo.roundtrip),
         "source_burst": _pct(src.last - src.first), "source_late": _pct(src.first - src.sched),
-        "over_deadline": int(np.sum(lat[ok] > 0.004)), "fallbacks": {}, "deadline_ms": 4.0,
+        "over_deadline": int(np.sum(lat[ok] > deadline)), "fallbacks": {},
+        "deadline_ms": deadline * 1e3,
     }
 
 

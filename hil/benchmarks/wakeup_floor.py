@@ -24,12 +24,8 @@ import time
 import can
 import numpy as np
 
+from controller.daemon.worker import ANSWER_BYTES, REQUEST_BYTES
 from hil.sched import try_sched_fifo
-
-# the daemon's solver request / answer record sizes (controller.daemon.worker._REQ / _ANS:
-# kind, id, seq64, t, speed, budget, 22 states / kind, id, seq64, 4 forces, solve, cpu, status)
-REQ_BYTES = 1 + 8 + 8 + 3 * 8 + 22 * 8
-ANS_BYTES = 1 + 8 + 8 + 4 * 8 + 2 * 8 + 1
 
 
 def _echo_main(conn, fifo_priority: int | None, cpu: int | None) -> None:  # pragma: no cover
@@ -38,7 +34,7 @@ def _echo_main(conn, fifo_priority: int | None, cpu: int | None) -> None:  # pra
         os.sched_setaffinity(0, {cpu})
     if fifo_priority:
         try_sched_fifo(fifo_priority)
-    answer = bytes(ANS_BYTES)
+    answer = bytes(ANSWER_BYTES)
     conn.send_bytes(b"ready")
     while True:
         data = conn.recv_bytes()
@@ -82,7 +78,7 @@ class Echo:
         if self.fifo_priority:
             self.sched_fifo = try_sched_fifo(self.fifo_priority)
         cmd = can.Message(arbitration_id=0x18FF0000, is_extended_id=True, data=bytes(8))
-        req = bytes(REQ_BYTES)
+        req = bytes(REQUEST_BYTES)
         conn, k = self._conn, 0
         while not self._stop.is_set() and k < self.n:
             msg = self.bus.recv(0.05)

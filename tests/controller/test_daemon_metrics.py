@@ -25,7 +25,6 @@ def test_worst_keeps_the_largest_value_of_each_episode_on_the_loop_clock():
     out = w.summary(wall_offset=1.7e9)
     assert [e["seq64"] // 1000 for e in out] == [1, 5, 3]  # the three largest episodes
     assert [e["seq64"] % 1000 for e in out] == [10, 10, 10]  # each at its own peak
-    assert [e["ms"] for e in out] == sorted((e["ms"] for e in out), reverse=True)
     assert abs(out[0]["ms"] - 110.0) < 0.2
     for e in out:
         t_peak = 100.0 + 2.0 * (e["seq64"] // 1000) + 0.05

@@ -4,13 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from controller.daemon.worker import _ANS, _REQ
 from hil.benchmarks import loop as bench
-from hil.benchmarks.wakeup_floor import ANS_BYTES, REQ_BYTES
-
-
-def test_the_floor_pipe_carries_records_of_the_daemons_size():
-    assert (REQ_BYTES, ANS_BYTES) == (_REQ.size, _ANS.size)
 
 
 def _args(**kw) -> argparse.Namespace:

@@ -479,7 +479,7 @@ def test_sigkill_of_the_daemon_plant_falls_back_within_its_timeout(rig):
     # timeout 2 cycles + next actuation + the 50 ms status cadence (+ scheduler slack: UML on a
     # loaded host stalls the plant process itself for tens of ms; failed once at 10 ms with
     # UML soaks running beside it)
-    slack = 0.05 if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else 0.01
+    slack = 0.05 if UML else 0.01
     assert first_fs - last_cmd <= 3 * 0.005 + 0.05 + slack, (first_fs - last_cmd, _env(plant))
     assert all(m == DamperMode.FAILSAFE_TIMEOUT for t, m in st if t > first_fs)
 
@@ -534,7 +534,7 @@ def short_soak(tmp_path_factory):
     dur = os.environ.get("TRUCK_HIL_CI_SOAK", "2m")
     # inside UML the daemon runs the generated C MPC (docs/soak.md: the Python MPC and its
     # solver process do not fit UML's one CPU beside the plant); elsewhere the Python MPC
-    ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
+    ctrl = "mpc-c" if UML else "mpc"
     with StallCanary(tmp / "canary.json") as canary:
         r = subprocess.run(CLI + ["soak", "--duration", dur, "--controller", ctrl, "--log",
                                   str(log), "--json"], capture_output=True, text=True,
@@ -580,7 +580,7 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
     non-passive reaches the bus or the dampers, and MPC resumes after each kill."""
     require_vcan("vcan0")
     log = tmp_path / "kill.log"
-    ctrl = "mpc-c" if os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml" else "mpc"
+    ctrl = "mpc-c" if UML else "mpc"
     # UML: MPC came back 1.6-1.9 s after a kill with the forkserver (controller.worker_start,
     # 2026-12-13 11:05), 3.9-21.9 s when each restart spawned a fresh interpreter: each kill
     # gets 15 s for MPC to come back
@@ -611,7 +611,7 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
             start = 0
         back = next(r.t_bus for r in after[start + 1:] if r.mode == "ACTIVE")
         assert back - k["wall"] == pytest.approx(k["resumed_after_s"], abs=1e-3)
-    if os.environ.get("TRUCK_HIL_VCAN_RUNNER") != "uml":  # a quiet CPU: the wire says it
+    if not UML:  # a quiet CPU: the wire says it
         assert all(k["solver_failure_fallbacks"] > 0 for k in kills["at"]), kills
     problems = [p for p in rep["verdict"]["problems"] if "solver" in p]
     assert not problems, problems
