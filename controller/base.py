@@ -1,4 +1,10 @@
-"""The interface every controller implements (offline, and later on the CAN bus)."""
+"""The interface every controller implements (offline, and later on the CAN bus).
+
+A controller may declare the actuator it is designed for as a class attribute ``actuator``:
+``"semi-active"`` (the default when absent: every passive and semi-active controller) or
+``"active"`` (an ideal force actuator, plant.damper's ``dampers="active"``: offline reference
+rows only; the controller daemon refuses such controllers). ``actuator_of`` reads it.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,21 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from plant.state import Measurement
+
+SEMI_ACTIVE = "semi-active"
+ACTIVE = "active"
+ACTUATORS = (SEMI_ACTIVE, ACTIVE)
+
+
+def actuator_of(controller: object) -> str:
+    """The actuator ``controller`` (an instance or class) declares: 'semi-active' or 'active'
+    (ValueError for anything else)."""
+    actuator = getattr(controller, "actuator", SEMI_ACTIVE)
+    if actuator not in ACTUATORS:
+        name = getattr(controller, "name", type(controller).__name__)
+        raise ValueError(f"controller {name!r}: actuator must be one of {ACTUATORS}, got "
+                         f"{actuator!r}")
+    return actuator
 
 
 @runtime_checkable

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from controller.base import Controller
+from controller.base import Controller, actuator_of
 from plant.excitation import Excitation
 from plant.params import TruckParams
 from plant.state import Measurement
@@ -56,17 +56,24 @@ def _steps(value: float, dt: float, what: str) -> int:
 
 
 def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Controller | None,
-                    *, dampers: str = "semi-active", dt_ctrl: float = 0.005,
+                    *, dampers: str | None = None, dt_ctrl: float = 0.005,
                     tau_c: float = 0.005, seed: int | None = None,
                     state_source: StateSource | None = None) -> Trajectory:
     """Simulate one load case with ``controller`` in the loop and return the Trajectory.
 
-    dampers='passive' is the passive reference truck (controller ignored, may be None).
+    dampers='passive' is the passive reference truck (controller ignored, may be None);
+    None (default) picks the damper the controller declares (controller.base.actuator_of):
+    'active' (the ideal force actuator, offline only) or 'semi-active'; an explicit
+    'semi-active' or 'active' overrides it.
     seed: forwarded to controllers that define ``seed(int)`` (stochastic ones); the plant is
     deterministic. Controller wall time per call is in extra['controller_time_s'].
     state_source: the controller gets ``state_source.measure(k, true_measurement)``; its
     ``extra()`` is added to the Trajectory's extra (semi-active runs only).
     """
+    if dampers is None:
+        if controller is None:
+            raise ValueError("run_closed_loop needs a controller (or dampers='passive')")
+        dampers = actuator_of(controller)
     plant = TruckPlant(params, dampers)
     dt = excitation.dt
     sub = 2 if 2 * dt <= STEP_MAX * (1 + 1e-9) else 1
@@ -89,7 +96,7 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
     if n_ctrl < 1:
         raise ValueError(f"dt_ctrl = {dt_ctrl:g} s must be at least the plant step {dt:g} s")
     if controller is None:
-        raise ValueError("dampers='semi-active' needs a controller (or use dampers='passive')")
+        raise ValueError(f"dampers={dampers!r} needs a controller (or use dampers='passive')")
     name = getattr(controller, "name", "none")
     times: list[float] = []
     t_cmd: list[float] = []

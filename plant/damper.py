@@ -1,4 +1,5 @@
-"""The four tractor dampers: semi-active (passivity region, lag, fail-safe) or passive.
+"""The four tractor dampers: semi-active (passivity region, lag, fail-safe), passive, or an
+ideal active force actuator (offline reference only).
 
 Semi-active damper (thesis Section 2.1.2, Fig. 1.4a, Alg. 1), per damper i:
 
@@ -31,6 +32,13 @@ of the public degressive truck curves (slope 1-3 kN*s/m at 1 m/s, falling) and l
 loader check that the semi-active upper limit covers the curve at *every* velocity
 (plant/params/loader.py). Parameters and sources: tractor_semitrailer.yaml.
 
+Ideal active actuator (``dampers="active"``, the physical upper bound of issue 17; offline
+only: the HIL plant node has no such damper and the controller daemon refuses active-only
+controllers), per damper i:
+
+    dw_i/dt = (d_i - w_i) / tau        the same lag and the same fail-safe demand d_i as above
+    u_i     = clip(w_i, -f_max, f_max)  a force source: no passivity limit, only the force limit
+
 Fail-safe law vs the passive curve: the fail-safe demand -failsafe_coefficient * v, saturated
 onto the passivity region, equals the passive curve below the knee (same coefficient, covered
 region) and exceeds it by at most f_max - F_b above the knee (the upper limit caps it).
@@ -45,7 +53,7 @@ import numpy as np
 from plant.damper_region import PassivityRegion
 from plant.params import TruckParams
 
-DAMPER_MODES = ("semi-active", "passive")
+DAMPER_MODES = ("semi-active", "passive", "active")
 
 
 def passive_coefficients(params: TruckParams) -> np.ndarray:
@@ -62,6 +70,11 @@ def passive_blowoff_forces(params: TruckParams) -> np.ndarray:
 def passive_force(v: np.ndarray, c_pass: np.ndarray, f_blowoff: np.ndarray) -> np.ndarray:
     """Passive damper force u = -clip(c_pass v, -F_b, F_b), N (broadcasts over (..., 4))."""
     return -np.clip(c_pass * np.asarray(v, dtype=float), -f_blowoff, f_blowoff)
+
+
+def active_force(w: np.ndarray, f_max: float) -> np.ndarray:
+    """Ideal active actuator: the lagged demand w clipped to +-f_max, N (no passivity limit)."""
+    return np.clip(np.asarray(w, dtype=float), -f_max, f_max)
 
 
 @dataclass(frozen=True)

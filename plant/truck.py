@@ -4,7 +4,8 @@ State s (46,) = [q (19), dq/dt (19), yaw (4), damper lag (4)]:
   q     generalised coordinates of plant/truck_model.py (heave/roll/pitch of 9 bodies, from
         static equilibrium; the trailer's heave follows from the fifth wheel);
   yaw   (v1, r1, r2, gamma) of the yaw-plane model in plant/truck_yaw.py;
-  lag   lagged force demands w of the semi-active dampers (plant/damper.py), N.
+  lag   lagged force demands w of the semi-active (or ideal active) dampers
+        (plant/damper.py), N.
 
 Nonlinear parts, evaluated each derivative call as a few vector operations:
   tyres       F = clip(F0 + k (road - z) + c (road_rate - dz/dt), 0, 3 (F0 + k (road - z))):
@@ -13,6 +14,7 @@ Nonlinear parts, evaluated each derivative call as a few vector operations:
   bump stops  F = k_bs / (2 e) * penetration^2 beyond the rattle space at the damper points
               (compression) and beyond the rebound travel (progressive: stiffness k_bs at e);
   dampers     semi-active: lag then Algorithm-1 saturation at the current velocity;
+              active (offline reference only): lag then a clip to +-f_max, no passivity limit;
               passive: u = -clip(c_pass v, -F_b, F_b) (digressive, ideal blow-off valve at
               F_b): the linear part -c_pass v is folded into the linear model, the blow-off
               correction c_pass v - clip(c_pass v, -F_b, F_b) is added beyond the knee only;
@@ -41,6 +43,7 @@ import numpy as np
 from plant.damper import (
     DAMPER_MODES,
     SemiActiveDamper,
+    active_force,
     passive_blowoff_forces,
     passive_coefficients,
     passive_force,
@@ -86,7 +89,8 @@ def _ended_at(k: int, s: np.ndarray, S: np.ndarray, CMD: np.ndarray, k_cmd: int,
     return RawRun(states=S[:k + 1].copy(), commands=CMD[:k + 1].copy(), rows=rows[:k + 1])
 
 class TruckPlant:
-    """Tractor-semitrailer plant with four semi-active (or passive) tractor dampers."""
+    """Tractor-semitrailer plant with four semi-active (or passive, or ideal active) tractor
+    dampers (``dampers``: one of plant.damper.DAMPER_MODES)."""
 
     def __init__(self, params: TruckParams, dampers: str = "semi-active", *,
                  peak_load_ratio: float | str | None = FROM_PARAMS) -> None:
@@ -203,16 +207,17 @@ class TruckPlant:
         ft = np.maximum(np.minimum(fs + r[..., 10:20] + e[..., 10:20], 3.0 * fs), 0.0)
         y, v = r[..., 20:24], r[..., 24:28]
         fb = self.bump_force(y)
-        if self.mode == "semi-active":
+        if self.mode != "passive":
             w = np.ascontiguousarray(s[..., I_LAG])
-            u = self.damper.saturate_fast(v, w)
+            u = (active_force(w, self.damper.region.f_max) if self.mode == "active"
+                 else self.damper.saturate_fast(v, w))
             tgt = self.damper.target(cmd, v)
             wdot = self.damper.lag_rate(w, tgt)
         else:
             u = passive_force(v, self.c_pass, self.f_blowoff)
             wdot = np.zeros_like(v)
         # passive: -c_pass v is in the linear part; add only the blow-off correction
-        ud = u if self.mode == "semi-active" else u + self.c_pass * v
+        ud = u if self.mode != "passive" else u + self.c_pass * v
         qdd = np.concatenate((q, ft, fb + ud), axis=-1) @ self._BT + self._c0
         spd, ax, delta = e[..., ROW_SPEED], e[..., ROW_ACCEL], e[..., ROW_STEER]
         ys = np.ascontiguousarray(s[..., I_YAW])
@@ -253,7 +258,8 @@ class TruckPlant:
         ET, BT, one = self._ET, self._BT_aug, self._one
         lo, hi, gain = self._lo, self._hi, self._bump_gain
         mid, half = self._mid, self._half
-        semi = self.mode == "semi-active"
+        semi = self.mode != "passive"  # a lagged demand: semi-active or active
+        active = self.mode == "active"
         dmp = self.damper
         zeros4 = self._zeros4
         slip_vT, sg_, sd_ = self._slip_vT, self.yaw.slip_gamma, self.yaw.slip_delta
@@ -265,6 +271,7 @@ class TruckPlant:
         tanh = np.tanh
         inv_tau = np.full(4, 1.0 / dmp.time_constant)
         saturate = dmp.saturator(4)
+        f_max = dmp.region.f_max
         plant = self
         c_pass, f_blow = self.c_pass, self.f_blowoff
         v_knee = f_blow / c_pass
@@ -287,7 +294,7 @@ class TruckPlant:
             if semi:
                 v = r[24:28]
                 w = s[NQ + 4:]
-                u = saturate(v, w)
+                u = clip(w, -f_max, f_max) if active else saturate(v, w)
                 tgt = plant._cmd if plant._cmd_valid else dmp.target(plant._cmd, v)
                 wdot = (tgt - w) * inv_tau
                 qdd = concatenate((q, ft, fb + u, one)) @ BT
@@ -604,7 +611,7 @@ class TruckPlant:
         a[:, 1] += acc[:, 0] + acc[:, 1] * (g.x_tractor_cog - g.bpillar_xb)
         theta = np.column_stack([q[:, 9], q[:, 10], np.zeros(len(q))])
         cab_acc = a - np.cross(theta, a)
-        if self.mode == "semi-active":
+        if self.mode != "passive":
             demand = self.damper.target(commands, out["v"])
         else:
             demand = out["u"]

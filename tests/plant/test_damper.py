@@ -118,4 +118,4 @@ def test_passive_reference_truck_uses_the_passive_coefficients():
     np.testing.assert_allclose(tr.damper_force, passive_force(tr.susp_vel, passive_coefficients(P),
                                                               passive_blowoff_forces(P)))
     with pytest.raises(ValueError, match="dampers must be one of"):
-        TruckPlant(P, "active")
+        TruckPlant(P, "fully-active")
