@@ -20,8 +20,12 @@ extension); damper force u_i positive = expanding; a passive force satisfies u_i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from plant.preview import RoadPreview
 
 DOF_NAMES: tuple[str, ...] = (
     "defl_fl",  # y1, m
@@ -54,6 +58,8 @@ class Measurement:
 
     t: sample time, s. seq: sequence number of the state (the command answering it carries it).
     x: (22,) state in STATE_NAMES order, SI units. speed: vehicle speed, m/s.
+    preview: the newest road profile ahead of the front axle the preview sensor delivered by
+    t (plant/preview.py), None without a preview sensor or when its profile is stale.
     """
 
     t: float
@@ -61,6 +67,7 @@ class Measurement:
     speed: float = 0.0
     seq: int = 0
     extra: dict[str, float] = field(default_factory=dict)
+    preview: RoadPreview | None = None
 
     @property
     def damper_velocity(self) -> np.ndarray:
