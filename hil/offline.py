@@ -25,6 +25,7 @@ import numpy as np
 from controller.base import Controller, actuator_of
 from plant.excitation import Excitation
 from plant.params import TruckParams
+from plant.preview import PreviewParams, PreviewSensor, sensor_for
 from plant.state import Measurement
 from plant.trajectory import Trajectory
 from plant.truck import DT, STEP_MAX, TruckPlant
@@ -58,7 +59,8 @@ def _steps(value: float, dt: float, what: str) -> int:
 def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Controller | None,
                     *, dampers: str | None = None, dt_ctrl: float = 0.005,
                     tau_c: float = 0.005, seed: int | None = None,
-                    state_source: StateSource | None = None) -> Trajectory:
+                    state_source: StateSource | None = None,
+                    preview: PreviewSensor | PreviewParams | None = None) -> Trajectory:
     """Simulate one load case with ``controller`` in the loop and return the Trajectory.
 
     dampers='passive' is the passive reference truck (controller ignored, may be None);
@@ -69,6 +71,8 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
     deterministic. Controller wall time per call is in extra['controller_time_s'].
     state_source: the controller gets ``state_source.measure(k, true_measurement)``; its
     ``extra()`` is added to the Trajectory's extra (semi-active runs only).
+    preview: a road preview sensor (plant/preview.py; settings are put on this excitation):
+    every Measurement gets ``preview.latest(t)``, the newest profile delivered by its time t.
     """
     if dampers is None:
         if controller is None:
@@ -109,6 +113,7 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
     seq = 0
     if state_source is not None:
         state_source.start(plant, excitation, sub * dt, n_ctrl, n_delay)
+    sensor = sensor_for(preview, excitation)
 
     def hook(k: int, s: np.ndarray) -> None:
         nonlocal seq
@@ -118,6 +123,8 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
             meas = plant.measure(s, t=float(t[k]), speed=float(speed[k]), seq=seq)
             if state_source is not None:
                 meas = state_source.measure(k, meas)
+            if sensor is not None:
+                meas.preview = sensor.latest(float(t[k]))
             seq += 1
             t0 = time.perf_counter()
             cmd = controller.command(meas)

@@ -236,3 +236,14 @@ class PreviewSensor:
                                heights=self.road.heights(float(t), self.s), valid=True)
         i = self.index_at(t)
         return self.profile(i) if i >= 0 else None
+
+
+def sensor_for(preview: PreviewSensor | PreviewParams | None,
+               excitation: Excitation) -> PreviewSensor | None:
+    """A sensor on ``excitation`` from settings (a new PreviewSensor) or a sensor (as is)."""
+    if preview is None or isinstance(preview, PreviewSensor):
+        return preview
+    if isinstance(preview, PreviewParams):
+        return PreviewSensor(preview, excitation)
+    raise TypeError(f"preview must be a PreviewSensor, PreviewParams or None, got "
+                    f"{type(preview).__name__}")
