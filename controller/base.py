@@ -44,3 +44,18 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def command(self, meas: Measurement) -> np.ndarray: ...
+
+
+def registered_actuator(name: str) -> str:
+    """The actuator registry controller ``name`` declares, without building it: its factory's
+    ``actuator`` attribute, a baseline's module ACTUATOR (controller/baselines), else
+    'semi-active' (also for a name that is not registered: the registry refuses it)."""
+    from controller.baselines import BASELINES, actuator
+    from controller.registry import CONTROLLERS
+
+    factory = CONTROLLERS.get(name)
+    if factory is None:
+        return SEMI_ACTIVE
+    if hasattr(factory, "actuator"):
+        return actuator_of(factory)
+    return actuator(name) if name in BASELINES else SEMI_ACTIVE

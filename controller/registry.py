@@ -66,6 +66,7 @@ CONTROLLERS: dict[str, Factory] = {
     "hybrid": _baseline("hybrid"),
     "clipped-lq": _baseline("clipped-lq"),
     "sh-add": _baseline("sh-add"),
+    "active-lq": _baseline("active-lq"),
     "mpc": _mpc("ipm"),
     "mpc-osqp": _mpc("osqp"),
     "mpc-c": _mpc_c,

@@ -134,10 +134,15 @@ class ClippedLqController(BaselineBase):
         return -(self.K @ z0) * self.u_max
 
 
-def make_clipped_lq(params: TruckParams, design: object = None) -> ClippedLqController:
-    """Registry factory; design_params: a TruckParams or {'rho', 'cab_z_acc', 'damper_lag'}."""
+def lq_options(design: object = None) -> dict:
+    """ClippedLqController keywords from a registry design_params: {'rho', 'cab_z_acc',
+    'damper_lag'} (missing: the tuned defaults), or a TruckParams / None (all defaults)."""
     opts = options_from(design)
     weights = replace(Weights(), cab_z_acc=float(opts.get("cab_z_acc", CLIPPED_LQ_Q_ZACC)))
+    return {"rho": opts.get("rho"), "weights": weights, "damper_lag": opts.get("damper_lag")}
+
+
+def make_clipped_lq(params: TruckParams, design: object = None) -> ClippedLqController:
+    """Registry factory; design_params: a TruckParams or {'rho', 'cab_z_acc', 'damper_lag'}."""
     return ClippedLqController(params, design if isinstance(design, TruckParams) else None,
-                               rho=opts.get("rho"), weights=weights,
-                               damper_lag=opts.get("damper_lag"))
+                               **lq_options(design))

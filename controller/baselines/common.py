@@ -122,9 +122,14 @@ class BaselineBase:
         else:
             u_des = self.demand(meas, x)
             u_des = np.where(np.isfinite(u_des), u_des, -self.b_pass * v)
-            u = self.region.saturate(v, u_des)
+            u = self.limit(v, u_des)
         self._u_prev = u
         return u
+
+    def limit(self, v: np.ndarray, u_des: np.ndarray) -> np.ndarray:
+        """The command sent for demand u_des (N) at damper velocity v (m/s): saturated onto the
+        passivity region (Alg. 1), as the semi-active damper would."""
+        return self.region.saturate(v, u_des)
 
 
 def per_damper(value: float | np.ndarray, what: str) -> np.ndarray:

@@ -337,6 +337,7 @@ def _cross_check(cfg: DaemonConfig) -> None:
             f"periods ({14 * t.period:g} s): an answer to an older state could carry the "
             f"4-bit state_seq of a newer one (docs/dbc.md, sequence numbers); only a lockstep "
             f"plant (testing.lockstep_plant) makes older answers unambiguous")
+    _check_actuator(s, cfg.controller.name)
     if cfg.controller.executor == "inline":
         inj = [k for k in ("slow_seqs", "block_seqs", "nan_seqs", "active_seqs")
                if getattr(cfg.testing, k)] + (["hold_gil"] if cfg.testing.hold_gil else [])
@@ -368,6 +369,19 @@ def _cross_check(cfg: DaemonConfig) -> None:
     if not ip.is_loopback:
         raise ConfigError(f"{s}: observability.metrics_host must be a loopback address, got "
                           f"{cfg.observability.metrics_host!r}")
+
+
+def _check_actuator(source: str, name: str) -> None:
+    """controller.name must be a semi-active controller: an active-only one (controller.base:
+    actuator 'active', e.g. active-lq) needs a force actuator that no damper of the truck is,
+    and the safety layer would replace its every non-passive force by the passive command."""
+    from controller.base import ACTIVE, registered_actuator
+
+    if registered_actuator(name) == ACTIVE:
+        raise ConfigError(
+            f"{source}: controller.name: {name!r} is an active-only controller (an ideal force "
+            f"actuator, offline reference rows only: truck-hil evaluate); the daemon drives "
+            f"semi-active dampers, choose a semi-active controller")
 
 
 def _check_force_grid(source: str, force_max: float, dbc_path: str | None) -> None:

@@ -114,10 +114,17 @@ def build_controller(spec: WorkerSpec):
     if spec.factory:
         mod_name, _, fn_name = spec.factory.partition(":")
         fn = getattr(importlib.import_module(mod_name), fn_name)
-        return fn(spec.controller, params, design)
-    from controller.registry import make_controller  # the controller engineer's registry
+        ctrl = fn(spec.controller, params, design)
+    else:
+        from controller.registry import make_controller  # the controller engineer's registry
 
-    return make_controller(spec.controller, params, design)
+        ctrl = make_controller(spec.controller, params, design)
+    from controller.base import ACTIVE, actuator_of
+
+    if actuator_of(ctrl) == ACTIVE:  # config load refuses the name; this catches a factory's
+        raise ValueError(f"controller {spec.controller!r} is active-only (an ideal force "
+                         f"actuator, offline only): the daemon drives semi-active dampers")
+    return ctrl
 
 
 def build_warm_controller(spec: WorkerSpec):

@@ -47,6 +47,7 @@ CONTROLLER_OPTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     "hybrid": {"gain": _NUM, "alpha": _NUM, "c_p": _NUM},
     "clipped-lq": {"rho": _NUM, "cab_z_acc": _NUM, "damper_lag": (bool,)},
     "sh-add": {"alpha": _NUM, "c_high": _NUM, "acc_source": (str,)},
+    "active-lq": {"rho": _NUM, "cab_z_acc": _NUM, "damper_lag": (bool,)},
     "mpc": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-osqp": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-c": {"preset": (str,), "time_budget_s": _NUM},

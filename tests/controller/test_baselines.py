@@ -6,8 +6,8 @@ import scipy.linalg
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.base import Controller
-from controller.baselines import BASELINES, make
+from controller.base import SEMI_ACTIVE, Controller
+from controller.baselines import BASELINES, actuator, make
 from controller.baselines.clipped_lq import ClippedLqController
 from controller.baselines.common import CornerKinematics
 from controller.baselines.groundhook import GroundhookController
@@ -25,6 +25,8 @@ REGION = PassivityRegion.from_params(PARAMS.dampers)
 MODEL = build_design_model(PARAMS)
 KIN = CornerKinematics.from_model(MODEL)
 CTRLS = {n: make(n, PARAMS) for n in BASELINES}
+# active-lq is the active reference (tests/controller/test_active_lq.py): no passivity region
+SEMI_ACTIVE_BASELINES = [n for n in BASELINES if actuator(n) == SEMI_ACTIVE]
 D_RS = np.array([PARAMS.suspension.rattle_compression_front] * 2
                 + [PARAMS.suspension.rattle_compression_rear] * 2)
 RNG = np.random.default_rng(7)
@@ -48,7 +50,7 @@ def meas(x):
     return Measurement(t=0.0, x=np.asarray(x, dtype=float), speed=19.4)
 
 
-@pytest.mark.parametrize("name", list(BASELINES))
+@pytest.mark.parametrize("name", SEMI_ACTIVE_BASELINES)
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(x=states(), x_prev=states())
 def test_every_force_lies_in_the_passivity_region_at_the_measured_velocity(name, x, x_prev):
