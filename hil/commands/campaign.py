@@ -8,6 +8,11 @@ DIR/runs/ are skipped unless --rerun. Default cluster: a LocalCluster on 127.0.0
 worker process per core. stdout: the summary tables (mean % change vs passive with 95 % CI over
 seeds) or, with --json, the summary object; the progress bar goes to stderr. Written into DIR:
 runs/*.parquet (one row a run), summary.json, summary.txt, tradeoff_*.png.
+
+    truck-hil campaign tradeoff --out docs/img [--seeds 0-4] [--quick] ...
+
+runs the trade-off study of examples/tradeoff.yaml instead (hil/commands/campaign_tradeoff.py,
+docs/tradeoff.md).
 """
 
 from __future__ import annotations
@@ -18,12 +23,21 @@ import re
 import sys
 from pathlib import Path
 
+from hil.commands.campaign_tradeoff import (
+    MODE,
+    add_tradeoff_arguments,
+    refuse_tradeoff_options,
+    run_tradeoff_command,
+)
 from hil.commands.simulate import CommandError, guarded
 
 
 def _campaign(args: argparse.Namespace) -> int:
     from hil.campaign import SpecError, load_campaign, run_and_report
 
+    if args.spec == MODE:
+        return run_tradeoff_command(args)
+    refuse_tradeoff_options(args)
     if args.workers is not None and args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is not None:
@@ -54,7 +68,8 @@ def _campaign(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("campaign", help="run a study of many simulations from a YAML spec on Dask",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("spec", metavar="SPEC.yaml", help="campaign spec (docs/campaign.md)")
+    p.add_argument("spec", metavar="SPEC.yaml",
+                   help=f"campaign spec (docs/campaign.md), or '{MODE}' (docs/tradeoff.md)")
     p.add_argument("--out", required=True, metavar="DIR", help="results directory")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="existing Dask scheduler, e.g. tcp://HOST:8786 (default: a LocalCluster)")
@@ -63,4 +78,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rerun", action="store_true", help="run again the runs already in DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_tradeoff_arguments(p)
     p.set_defaults(func=guarded(_campaign))
