@@ -41,20 +41,22 @@ families:
     controller: clipped-lq
     lines:
       - {knob: options.rho, values: [0.35, 0.5, 0.85, 1.4, 2.0]}            # tuned 0.85
+  # The physical reference: the same LQ design driving an ideal force actuator (the plant's
+  # active damper: same lag, +-f_max, no passivity limit; offline only).
+  - family: active-lq
+    controller: active-lq
+    reference: true       # drawn, not in the Pareto front
+    lines:
+      - {knob: options.rho, values: [0.35, 0.5, 0.85, 1.4, 2.0]}            # default 0.85
   # Skipped, with a message, until they are in controller/registry.py (issue 17).
   - family: mpc-preview
     controller: mpc-preview
     options: {preset: tuned}
     lines:
       - {knob: weights.bpillar_z_wk, values: [10, 20, 30, 45, 60]}
-  - family: mpc-oracle
+  - family: mpc-oracle    # the semi-active bound: knows the road ahead
     controller: mpc-oracle
+    reference: true
     options: {preset: tuned}
     lines:
       - {knob: weights.bpillar_z_wk, values: [10, 20, 30, 45, 60]}
-  # The active reference (an ideal force actuator, far below the semi-active points): enable
-  # it once hil/campaign/spec.py's CONTROLLER_OPTIONS lists its options (clipped-lq's).
-  # - family: active-lq
-  #   controller: active-lq
-  #   lines:
-  #     - {knob: options.rho, values: [0.3, 0.5, 0.85, 1.4]}

@@ -12,7 +12,8 @@ ax_w RMS and the front tyre force RMS (mean of FL and FR) against the passive tr
 seed, mean and 95 % CI over the seeds (``hil.campaign.stats``). Written into ``out``:
 tradeoff_az_tyre.png, tradeoff_az_ax.png (hil.campaign.tradeoff_plots), tradeoff_points.json
 and tradeoff_points.csv; the Pareto front (``pareto_front``) is taken over every point and the
-passive truck, separately for each figure.
+passive truck, separately for each figure, except the points of families marked
+``reference: true`` (physical bounds such as the active actuator), which are drawn beside it.
 
 A knob is ``options.<key>`` (the registry factory's design dict, as the campaign spec checks it)
 or ``weights.<field>`` (an MPC ``Weights`` override); ``scale`` multiplies each value (units:
@@ -51,7 +52,7 @@ from hil.campaign.table import unflatten_metrics
 TOP_KEYS = ("name", "seeds", "road", "quick", "families")
 ROAD_KEYS = ("road_class", "speed", "duration", "params")
 QUICK_KEYS = ("seeds", "duration", "values")
-FAMILY_KEYS = ("family", "controller", "options", "lines")
+FAMILY_KEYS = ("family", "controller", "options", "lines", "reference")
 LINE_KEYS = ("knob", "values", "scale", "relative")
 KNOB_KINDS = ("options", "weights")
 METRICS = ("az_w_rms", "ax_w_rms", "tire_force_rms")
@@ -84,13 +85,16 @@ class Line:
 
 @dataclass(frozen=True)
 class Family:
-    """A controller family: registry name, base options, its lines; ``where`` for messages."""
+    """A controller family: registry name, base options, its lines; ``where`` for messages.
+    A reference family (a physical bound: active-lq, mpc-oracle) is drawn but left out of
+    the Pareto front."""
 
     family: str
     controller: str
     options: dict[str, Any]
     lines: tuple[Line, ...]
     where: str
+    reference: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,7 @@ class Setting:
     options: dict[str, Any]
     weights: dict[str, Any]
     runs: tuple[RunSpec, ...]
+    reference: bool = False
 
 
 @dataclass(frozen=True)
@@ -160,6 +165,7 @@ class Point:
     change: dict[str, Interval]
     options: dict[str, Any] = field(default_factory=dict)
     weights: dict[str, Any] = field(default_factory=dict)
+    reference: bool = False
 
 
 @dataclass
@@ -234,7 +240,9 @@ def _family(raw: Any, where: str) -> Family:
         raise SpecError(f"{where}.lines: expected a non-empty list, got {lines!r}")
     parsed = tuple(_line(x, f"{where}.lines[{i}]") for i, x in enumerate(lines))
     _unique([ln.knob for ln in parsed], f"{where}.lines[{{}}].knob")
-    return Family(name, ctrl, dict(options), parsed, where)
+    reference = raw.get("reference", False)
+    _check_type(reference, (bool,), f"{where}.reference")
+    return Family(name, ctrl, dict(options), parsed, where, bool(reference))
 
 
 def _unique(names: Sequence[str], where: str) -> None:
@@ -384,7 +392,7 @@ def _setting(spec: TradeoffSpec, family: Family, li: int, value: float) -> Setti
         raise SpecError(f"{where}: {msg}") from exc
     runs = tuple(r for r in camp.runs if not r.is_reference)
     return Setting(family.family, family.controller, line.knob, value, label, options,
-                   weights, runs)
+                   weights, runs, family.reference)
 
 
 def plan_tradeoff(spec: TradeoffSpec) -> Plan:
@@ -466,15 +474,17 @@ def points_from_rows(spec: TradeoffSpec, plan: Plan, rows: Sequence[dict[str, An
             continue
         change = {k: mean_ci95([c.get(k) for c in changes]) for k in POINT_KEYS}
         points.append(Point(s.family, s.controller, s.knob, s.value, s.label, tuple(seeds),
-                            change, s.options, s.weights))
+                            change, s.options, s.weights, s.reference))
     return points, failed
 
 
 def pareto_of(points: Sequence[Point]) -> dict[str, list[int]]:
-    """Per figure (its file stem), the indices of the points on its Pareto front."""
+    """Per figure (its file stem), the indices of the points on its Pareto front (the
+    reference families left out, the passive truck in)."""
     out = {}
     for stem, xkey, ykey, _, _ in FIGURES:
-        xy = [(i, p.change[xkey].mean, p.change[ykey].mean) for i, p in enumerate(points)]
+        xy = [(i, p.change[xkey].mean, p.change[ykey].mean) for i, p in enumerate(points)
+              if not p.reference]
         kept = [(i, x, y) for i, x, y in xy if x is not None and y is not None]
         front = pareto_front([(x, y) for _, x, y in kept])
         out[stem] = [kept[j][0] for j in front]
@@ -499,7 +509,7 @@ def point_json(p: Point, fronts: dict[str, list[int]], i: int) -> dict[str, Any]
     """One point of tradeoff_points.json."""
     return {"family": p.family, "controller": p.controller, "knob": p.knob, "value": p.value,
             "label": p.label, "options": p.options, "weights": p.weights,
-            "seeds": list(p.seeds),
+            "reference": p.reference, "seeds": list(p.seeds),
             "change_pct": {k: p.change[k].mean for k in POINT_KEYS},
             "change_pct_ci95": {k: p.change[k].ci95 for k in POINT_KEYS},
             "pareto": {stem: i in idx for stem, idx in fronts.items()}}
@@ -517,7 +527,7 @@ def write_points(out: Path, spec: TradeoffSpec, points: Sequence[Point],
     jpath = out / "tradeoff_points.json"
     jpath.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
     cpath = out / "tradeoff_points.csv"
-    cols = (["family", "controller", "knob", "value", "label", "n_seeds"]
+    cols = (["family", "controller", "knob", "value", "label", "reference", "n_seeds"]
             + [f"{k}{s}" for k in POINT_KEYS for s in ("_change_pct", "_ci95")]
             + [f"pareto_{stem}" for stem, *_ in FIGURES])
     with cpath.open("w", newline="") as fh:
@@ -525,7 +535,7 @@ def write_points(out: Path, spec: TradeoffSpec, points: Sequence[Point],
         w.writerow(cols)
         for i, p in enumerate(points):
             w.writerow([p.family, p.controller, p.knob or "", "" if p.value is None else p.value,
-                        p.label, len(p.seeds)]
+                        p.label, int(p.reference), len(p.seeds)]
                        + [_fmt(v) for k in POINT_KEYS for v in (p.change[k].mean,
                                                                p.change[k].ci95)]
                        + [int(i in fronts[stem]) for stem, *_ in FIGURES])

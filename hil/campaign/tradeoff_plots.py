@@ -1,7 +1,8 @@
 """The trade-off figures of hil.campaign.tradeoff: each family a colour, each of its lines a
 marker and line style, one marker per setting with 95 % CI bars in both directions and its
-value written beside it, the passive truck as a black cross at (0, 0), and the Pareto front of
-all points (the passive truck included) ringed and joined by its attainment staircase.
+value written beside it (hollow markers: a reference family), the passive truck as a black
+cross at (0, 0), and the Pareto front (hil.campaign.tradeoff.pareto_of: every point but the
+references', the passive truck included) ringed and joined by its attainment staircase.
 """
 
 from __future__ import annotations
@@ -48,13 +49,15 @@ def _figure(points: Sequence[Point], front: Sequence[int], xkey: str, ykey: str,
                         yerr=[p.change[ykey].ci95 or 0.0 for p in pts],
                         fmt=MARKERS[li % len(MARKERS)], ls=STYLES[li % len(STYLES)],
                         color=colour, ms=5, lw=1.0, elinewidth=0.6, capsize=2, alpha=0.9,
-                        label=f"{family}: {knob.split('.', 1)[-1]}")
+                        mfc="none" if pts[0].reference else colour,
+                        label=f"{family}: {knob.split('.', 1)[-1]}"
+                        + (" (reference)" if pts[0].reference else ""))
             for p, x, y in zip(pts, xs, ys, strict=True):
                 ax.annotate(f"{p.value:g}", (x, y), textcoords="offset points",
                             xytext=(3, 3), fontsize=6, color=colour)
     on = [points[i] for i in front]
     fx, fy = _means(on, xkey), _means(on, ykey)
-    ax.plot(fx, fy, "k--", lw=0.9, drawstyle="steps-post", label="Pareto front (all points)")
+    ax.plot(fx, fy, "k--", lw=0.9, drawstyle="steps-post", label="Pareto front (all but references)")
     ax.scatter(fx, fy, s=150, facecolors="none", edgecolors="k", linewidths=1.0)
     ax.scatter([0.0], [0.0], marker="x", s=60, color="k", zorder=5, label=PASSIVE)
     ax.axhline(0.0, color="0.8", lw=0.5, zorder=0)

@@ -92,6 +92,8 @@ def fam(controller, *lines, **kw):
     (spec(families=[fam("skyhook", {"knob": "options.c_sky", "values": [1]},
                         {"knob": "options.c_sky", "values": [2]})]),
      ["families[0].lines[1].knob", "'options.c_sky'", "twice"]),
+    (spec(families=[fam("skyhook", {"knob": "options.c_sky", "values": [1]}, reference=1)]),
+     ["families[0].reference", "1"]),
     (spec(families=[fam("passive", {"knob": "options.x", "values": [1]})]),
      ["families[0].controller", "passive"]),
 ])
@@ -172,7 +174,8 @@ def test_tiny_sweep_on_a_local_cluster_writes_the_figures_and_points(tmp_path, c
     f = tmp_path / "t.yaml"
     f.write_text(yaml.safe_dump(spec(families=[
         fam("skyhook", {"knob": "options.c_sky", "scale": 15000.0, "values": [2, 8]}),
-        fam("mpc-nosuch", {"knob": "weights.u", "values": [1]})])))
+        fam("mpc-nosuch", {"knob": "weights.u", "values": [1]}),
+        fam("active-lq", {"knob": "options.rho", "values": [0.85]}, reference=True)])))
     out, cache = tmp_path / "img", tmp_path / "cache"
     args = ["campaign", "tradeoff", "--spec", str(f), "--out", str(out), "--cache", str(cache),
             "--workers", "1", "--no-progress"]
@@ -184,15 +187,16 @@ def test_tiny_sweep_on_a_local_cluster_writes_the_figures_and_points(tmp_path, c
         data = (out / name).read_bytes()
         assert data[:8] == PNG and len(data) > 20_000
     pts = json.loads((out / "tradeoff_points.json").read_text())
-    assert pts["points"] == res["points"] and pts["seeds"] == [0] and pts["ran"] == 3
+    assert pts["points"] == res["points"] and pts["seeds"] == [0] and pts["ran"] == 4
     assert [p["label"] for p in pts["points"]] == ["passive", "skyhook c_sky=2",
-                                                   "skyhook c_sky=8"]
+                                                   "skyhook c_sky=8", "active-lq rho=0.85"]
     assert [p["options"] for p in pts["points"][1:]] == [{"c_sky": 30000.0},
-                                                         {"c_sky": 120000.0}]
+                                                         {"c_sky": 120000.0}, {"rho": 0.85}]
+    assert [p["reference"] for p in pts["points"]] == [False, False, False, True]
     # the change against the passive row of the same seed, from the Parquet table itself
     table = pq.read_table(cache / "runs").to_pylist()
     (ref,) = [r for r in table if r["controller"] == "passive"]
-    for p in pts["points"][1:]:
+    for p in pts["points"][1:3]:
         (row,) = [r for r in table if r["options"] == json.dumps(p["options"])]
         front, front_ref = (row["tire_force_rms_fl"] + row["tire_force_rms_fr"],
                             ref["tire_force_rms_fl"] + ref["tire_force_rms_fr"])
@@ -201,9 +205,12 @@ def test_tiny_sweep_on_a_local_cluster_writes_the_figures_and_points(tmp_path, c
                 "tire_force_rms_front": 100 * (front / front_ref - 1)}
         assert p["change_pct"] == pytest.approx(want, rel=1e-9)
         assert set(p["change_pct_ci95"].values()) == {None}  # one seed: no interval
+    # the active reference is far ahead on az and ax, yet out of the front of the others
+    active = pts["points"][3]["change_pct"]
+    assert active["az_w_rms"] < -30 and active["ax_w_rms"] < -50
     for stem, xkey in (("tradeoff_az_tyre", "tire_force_rms_front"),
                        ("tradeoff_az_ax", "ax_w_rms")):
-        xy = [(p["change_pct"][xkey], p["change_pct"]["az_w_rms"]) for p in pts["points"]]
+        xy = [(p["change_pct"][xkey], p["change_pct"]["az_w_rms"]) for p in pts["points"][:3]]
         assert {i for i, p in enumerate(pts["points"]) if p["pareto"][stem]} \
             == brute_force_front(xy)
     with (out / "tradeoff_points.csv").open() as fh:
@@ -214,7 +221,7 @@ def test_tiny_sweep_on_a_local_cluster_writes_the_figures_and_points(tmp_path, c
     # again: everything from the cache, nothing runs
     assert main(args) == 0
     text = capsys.readouterr().out
-    assert "0 runs ran, 3 from the cache, 0 failed" in text and "skyhook c_sky=8" in text
+    assert "0 runs ran, 4 from the cache, 0 failed" in text and "skyhook c_sky=8" in text
 
 
 def test_campaign_refuses_tradeoff_options_with_a_spec_file(tmp_path, capsys):
