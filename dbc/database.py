@@ -23,6 +23,7 @@ CYCLE = 0.005  # s, the 200 Hz loop
 SA_CONTROLLER = 0x2F  # 47 "Suspension - System Controller #1": the MPC daemon
 SA_SENSORS = 0x47  # 71 "Chassis Controller #1": truck state sensor node (plant emulator)
 SA_DAMPER_ECU = 0x40  # 64 "Suspension - System Controller #2": damper valve driver (plant)
+SA_PREVIEW = 0xE8  # 232 "Forward Road Image Processor": road preview sensor (plant emulator)
 
 # Frame ids (29-bit, without the DBC's 0x80000000 extended flag).
 ID_STATE_DEFL = 0x0CFF1047  # TruckStateDefl, PGN 0xFF10, priority 3
@@ -33,6 +34,10 @@ ID_STATE_AXLE = 0x0CFF1447  # TruckStateAxle, PGN 0xFF14
 ID_COMMAND = 0x08FF202F  # DamperCommand, PGN 0xFF20, priority 2 (wins arbitration)
 ID_CONTROLLER_STATUS = 0x18FF212F  # ControllerStatus, PGN 0xFF21, priority 6, 10 Hz
 ID_DAMPER_STATUS = 0x14FF3040  # DamperStatus, PGN 0xFF30, priority 5, 20 Hz
+ID_PREVIEW_1 = 0x18FF40E8  # RoadPreview1 (header + points 0-1), PGN 0xFF40, priority 6, 5 Hz
+ID_PREVIEW_2 = 0x18FF41E8  # RoadPreview2 (points 2-4), PGN 0xFF41
+ID_PREVIEW_3 = 0x18FF42E8  # RoadPreview3 (points 5-7), PGN 0xFF42
+ID_PREVIEW_4 = 0x18FF43E8  # RoadPreview4 (points 8-10), PGN 0xFF43
 
 COMMAND_ID = ID_COMMAND
 COMMAND_DLC = DLC
@@ -44,6 +49,9 @@ STATE_MESSAGES: tuple[str, ...] = (
 STATE_IDS: tuple[int, ...] = (
     ID_STATE_DEFL, ID_STATE_DEFL_RATE, ID_STATE_BODY, ID_STATE_BODY_RATE, ID_STATE_AXLE,
 )
+PREVIEW_MESSAGES: tuple[str, ...] = ("RoadPreview1", "RoadPreview2", "RoadPreview3",
+                                     "RoadPreview4")
+PREVIEW_IDS: tuple[int, ...] = (ID_PREVIEW_1, ID_PREVIEW_2, ID_PREVIEW_3, ID_PREVIEW_4)
 COMMAND_MESSAGE = "DamperCommand"
 CONTROLLER_STATUS_MESSAGE = "ControllerStatus"
 DAMPER_STATUS_MESSAGE = "DamperStatus"

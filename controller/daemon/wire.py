@@ -8,10 +8,13 @@ project's DBC codec (dbc/); tests may use any object with the same attributes.
 
 from __future__ import annotations
 
+import collections
+import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol
+from typing import Any, Protocol
 
 import can
 import numpy as np
@@ -153,6 +156,15 @@ class DbcWire:
     unknown ids are ``unknown_id``; our command PGN from another source address is ``own_id``.
     The arrival time of a state is the local monotonic time of its *first* frame, corrected
     by that frame's age from its bus timestamp (kernel receive time on socketcan; FrameAge).
+
+    Road preview (RoadPreview1..4, dbc/preview.py): never a watchdog fault. A complete profile
+    is dated at the first state assembled after it: t = meas.t - age, and for every later state
+    ``age + k * cycle`` (k states on), so the date follows the sender's clock in lockstep too.
+    Each Measurement gets the newest profile while that elapsed time is at most
+    ``preview_timeout`` (default 3 profile periods, 0.6 s), else None (stale). Bad frames and
+    partial or inconsistent profiles are counted (``preview_counts``), logged through
+    ``preview_log`` (a JsonLog.emit-like callable; default the ``logging`` module; at most
+    every ``preview_log_every``-th of a kind after the first ten) and ignored.
     """
 
     def __init__(self, dbc_path: str | None = None, clock_offset=None) -> None:
@@ -195,6 +207,18 @@ class DbcWire:
         self._cycle_starts = 0
         self._first_t = 0.0
         self._incomplete = 0
+        from dbc.preview import PreviewAssembler, PreviewCodec
+
+        self.preview_rx = PreviewAssembler(PreviewCodec(self.codec))
+        self.preview_counts = self.preview_rx.counts
+        self._preview_period = self.codec.layouts[dbm.PREVIEW_MESSAGES[0]].cycle_time
+        self.preview_timeout = 3.0 * self._preview_period
+        self._cycle = dbm.CYCLE
+        self._preview: Any = None  # newest complete WireProfile
+        self._preview_elapsed: float | None = None  # s since measured, at the last state
+        self.preview_log: Callable[..., None] | None = None
+        self.preview_log_every = 100
+        self._logged: collections.Counter[str] = collections.Counter()
 
     def codec_round_trip(self, forces: np.ndarray) -> np.ndarray:
         """The codec's encode -> decode round trip (forces clipped into the DBC range first;
@@ -220,9 +244,11 @@ class DbcWire:
         return all(np.array_equal(self._fast(p), self.codec_round_trip(p)) for p in probes)
 
     def receive_filters(self) -> list[dict]:
-        """python-can ``can_filters`` admitting the five TruckState PGNs and the DamperCommand
-        PGN from any priority and source address (J1939: match EDP, DP, PF, PS)."""
-        names = [*self._dbm.STATE_MESSAGES, self._dbm.COMMAND_MESSAGE]
+        """python-can ``can_filters`` admitting the five TruckState PGNs, the DamperCommand
+        PGN and the four RoadPreview PGNs from any priority and source address (J1939: match
+        EDP, DP, PF, PS)."""
+        names = [*self._dbm.STATE_MESSAGES, self._dbm.COMMAND_MESSAGE,
+                 *self._dbm.PREVIEW_MESSAGES]
         return [{"can_id": (self.codec.layouts[n].pgn << 8), "can_mask": 0x03FFFF00,
                  "extended": True} for n in names]
 
@@ -272,6 +298,8 @@ class DbcWire:
             events.append(FrameEvent("unknown_id", res.frame_id, res.detail))
         elif status == "WRONG_SOURCE" and res.name == self._dbm.COMMAND_MESSAGE:
             events.append(FrameEvent("own_id", res.frame_id, res.detail))
+        elif self.preview_rx.is_preview(res.name):
+            self._on_preview(res)
         elif res.name in self._state_names:
             if res.values is not None:
                 if self.rx.cycle_starts != self._cycle_starts:  # this frame opened a cycle
@@ -280,9 +308,52 @@ class DbcWire:
             elif status in _STATUS_TO_FAULT:
                 events.append(FrameEvent(_STATUS_TO_FAULT[status], res.frame_id, res.detail))
         if state is not None:
-            events.append(StateEvent(state.to_measurement(), int(state.seq),
-                                     min(self._first_t, t_mono)))
+            meas = state.to_measurement()
+            meas.preview = self._preview_for(meas.t)
+            events.append(StateEvent(meas, int(state.seq), min(self._first_t, t_mono)))
         return events
+
+    # -- road preview -------------------------------------------------------------------------
+    def _on_preview(self, res) -> None:
+        rx = self.preview_rx
+        before = dict(rx.counts)
+        prof = rx.feed(res)
+        if prof is not None:
+            self._preview, self._preview_elapsed = prof, None
+        for kind in ("bad_frame", "partial", "bad_header", "internal_error"):
+            if rx.counts[kind] != before.get(kind, 0):
+                self._log_preview(kind, rx.last_error)
+
+    def _log_preview(self, kind: str, detail: str) -> None:
+        n = self._logged[kind] = self._logged[kind] + 1
+        if n > 10 and n % self.preview_log_every:
+            return
+        fields = {"kind": kind, "detail": detail, "count": self.preview_counts[kind]}
+        if self.preview_log is not None:
+            self.preview_log("warning", "preview_ignored", **fields)
+        else:
+            logging.getLogger("controller.daemon.preview").warning(
+                "preview ignored: %s (%s), %d so far", kind, detail, fields["count"])
+
+    def _preview_for(self, t_state: float):
+        """The newest profile dated for the state at ``t_state`` (None if none or stale)."""
+        prof = self._preview
+        if prof is None:
+            return None
+        if self._preview_elapsed is None:  # the first state after the profile: its anchor
+            self._preview_elapsed = prof.age
+        else:
+            self._preview_elapsed += self._cycle
+        if self._preview_elapsed > self.preview_timeout + 1e-9:
+            self.preview_counts["stale"] += 1
+            self._preview = None
+            return None
+        return prof.dated(t_state - self._preview_elapsed)
+
+    def preview_stats(self) -> dict[str, int]:
+        """Counts of the road preview: profiles, invalid, partial, bad_frame, bad_header,
+        stale (a profile dropped for age), internal_error."""
+        return dict(self.preview_counts)
 
     def cycle_pending(self) -> bool:
         """Some, not all, frames of a state cycle are in: the rest follow within microseconds

@@ -2,6 +2,8 @@
 
 import random
 
+import pytest
+
 from dbc import database as dbm
 from dbc.budget import (
     bus_budget,
@@ -49,7 +51,13 @@ def test_budget_within_40_percent():
     by = {r["name"]: r for r in b["messages"]}
     assert by["DamperCommand"]["rate_hz"] == 200 and by["DamperCommand"]["load_pct"] == 6.4
     assert abs(sum(r["load_pct"] for r in b["messages"]) - b["bus_load_pct"]) < 1e-9
-    assert b["bus_load_pct"] == 100 * (6 * 160 * 200 + 160 * 20 + 160 * 10) / 500_000
+    # the loop (6 frames at 200 Hz), the two statuses and the road preview (4 frames at 5 Hz):
+    # the preview takes exactly the 0.64 % the loop left below the limit
+    assert b["bus_load_pct"] == 100 * (6 * 160 * 200 + 160 * 20 + 160 * 10
+                                       + 4 * 160 * 5) / 500_000 == 40.0
+    preview = [r for r in b["messages"] if r["name"].startswith("RoadPreview")]
+    assert len(preview) == 4 and all(r["priority"] == 6 and r["rate_hz"] == 5 for r in preview)
+    assert sum(r["load_pct"] for r in preview) == pytest.approx(0.64, abs=1e-12)
 
 
 def test_measured_load_of_the_fixture_is_below_the_worst_case(capsys):
@@ -73,6 +81,6 @@ def test_measured_load_of_the_fixture_is_below_the_worst_case(capsys):
 def test_budget_command_fails_over_the_limit(capsys):
     from hil.cli import main
 
-    assert main(["dbc", "budget", "--bitrate", "250000"]) == 1  # J1939-11 rate: 78.7 %
-    assert "78.72 %" in capsys.readouterr().out and not bus_budget(bitrate=250_000)[
+    assert main(["dbc", "budget", "--bitrate", "250000"]) == 1  # J1939-11 rate: 80 %
+    assert "80.00 %" in capsys.readouterr().out and not bus_budget(bitrate=250_000)[
         "within_limit"]

@@ -14,7 +14,7 @@ def db():
 
 
 def test_loads_with_cantools_as_j1939(db):
-    assert len(db.messages) == 8
+    assert len(db.messages) == 12
     for m in db.messages:
         assert m.is_extended_frame and m.protocol == "j1939", m.name
         assert m.length == dbm.DLC
@@ -39,7 +39,8 @@ def test_loads_with_canmatrix():
     cmd = frames["DamperCommand"]
     assert cmd.arbitration_id.id == dbm.ID_COMMAND
     assert {s.name for s in cmd.signals} >= {"force_fl", "state_seq", "mode", "e2e_crc"}
-    assert sorted(b.name for b in matrix.ecus) == ["DamperECU", "SuspController", "TruckSensors"]
+    assert sorted(b.name for b in matrix.ecus) == ["DamperECU", "PreviewSensor", "SuspController",
+                                                   "TruckSensors"]
 
 
 def test_constants_match_the_dbc(db):
@@ -52,6 +53,9 @@ def test_constants_match_the_dbc(db):
     assert dbm.j1939_fields(dbm.ID_COMMAND) == (2, 0xFF20, dbm.SA_CONTROLLER)
     assert dbm.j1939_fields(dbm.ID_STATE_DEFL)[2] == dbm.SA_SENSORS
     assert dbm.j1939_fields(dbm.ID_DAMPER_STATUS)[2] == dbm.SA_DAMPER_ECU
+    assert tuple(ids[n] for n in dbm.PREVIEW_MESSAGES) == dbm.PREVIEW_IDS
+    assert [dbm.j1939_fields(i) for i in dbm.PREVIEW_IDS] == [
+        (6, 0xFF40 + k, dbm.SA_PREVIEW) for k in range(4)]
     # The command wins arbitration against every other frame of the loop.
     assert dbm.ID_COMMAND == min(ids.values())
 

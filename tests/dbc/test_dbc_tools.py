@@ -40,7 +40,8 @@ def test_truck_hil_decode_json(capsys):
     assert len(frames) == 1230 and summary["frames"] == 1230
     assert all(f["status"] == "OK" for f in frames)
     names = {f["name"] for f in frames}
-    assert names == {m.name for m in dbm.load_database().messages}
+    # the fixture was recorded without a preview sensor: every other message is in it
+    assert names == {m.name for m in dbm.load_database().messages} - set(dbm.PREVIEW_MESSAGES)
     cmd = next(f for f in frames if f["name"] == "DamperCommand")
     assert cmd["signals"]["mode"] == "PASSIVE" and cmd["units"]["force_fl"] == "N"
     assert summary["status"]["TruckStateDefl"] == {"OK": 200}
@@ -78,7 +79,7 @@ def test_budget_command(capsys):
     b = json.loads(capsys.readouterr().out)
     assert b["bus_load_pct"] <= 40.0
     assert main(["dbc", "budget"]) == 0
-    assert "39.36 %" in capsys.readouterr().out
+    assert "40.00 %" in capsys.readouterr().out
 
 
 def test_docs_frame_table_is_the_generated_one(capsys):
