@@ -7,7 +7,10 @@ Results layout (also the JSON printed by ``truck-hil simulate/evaluate --json``)
 ``passive`` (the passive reference truck) is always present; its change_pct is 0 everywhere
 (None where its own value is zero). Over seeds (``evaluate --seeds``, hil.campaign.evaluate)
 each entry also has ``change_pct_ci95`` and ``seeds``; the tables then print ``mean
-±half-width``. Plots follow Appendix A: spectra of the weighted cab
+±half-width``. ``truck-hil evaluate`` adds ``headroom_share_pct`` to every entry (over seeds
+also ``headroom_share_pct_ci95``): the entry's share of the physical headroom, its az_w gain
+over the active bound's (``ACTIVE_BOUND``, the ideal active actuator; ``headroom_share``),
+None where the bound did not run on that load case. Plots follow Appendix A: spectra of the weighted cab
 accelerations, cab pitch/roll and tyre forces (A.1-A.3, random road) and time segments
 (A.4-A.18) of every load case, each controller overlaid on the passive truck.
 """
@@ -27,6 +30,8 @@ from plant.scenarios import SCENARIOS
 from plant.trajectory import Trajectory
 
 PASSIVE = "passive"
+ACTIVE_BOUND = "active-lq"  # the physical upper bound (ideal active actuator, issue 17)
+HEADROOM_METRIC = "az_w_rms"
 DASH = "--"  # the thesis's dash: not applicable (reference is zero)
 
 # (header, metric key, list index or None): thesis Table 4.1 columns tf1..tf4, x'', y'', z'',
@@ -61,6 +66,30 @@ def metrics_results(metrics: Mapping[str, dict[str, Any]]) -> dict[str, dict[str
         if name != PASSIVE:
             out[name] = {"metrics": m, "change_pct": change_pct(m, ref)}
     return out
+
+
+def headroom_share(change: Mapping[str, Any], bound: Mapping[str, Any]) -> float | None:
+    """A controller's share of the headroom, %: its az_w gain over the active bound's, with
+    gain = -change_pct of az_w RMS vs passive (so 100 = the bound, 0 = passive, < 0 = worse
+    than passive). change, bound: change_pct dicts. None where a value is missing or the bound
+    gains nothing (no headroom to share)."""
+    c, b = change.get(HEADROOM_METRIC), bound.get(HEADROOM_METRIC)
+    if c is None or b is None or not b < 0:
+        return None
+    return 100.0 * float(c) / float(b) + 0.0  # + 0.0: passive's -0.0 as 0.0
+
+
+def add_headroom_shares(results: dict[str, dict[str, dict[str, Any]]]
+                        ) -> dict[str, dict[str, dict[str, Any]]]:
+    """Set ``headroom_share_pct`` on every entry of one-road results (in place; returned):
+    headroom_share against the ACTIVE_BOUND entry of the same load case (None without one)."""
+    for per in results.values():
+        bound = per.get(ACTIVE_BOUND)
+        for entry in per.values():
+            entry["headroom_share_pct"] = (None if bound is None else
+                                           headroom_share(entry["change_pct"],
+                                                          bound["change_pct"]))
+    return results
 
 
 def _clean(obj: Any) -> Any:
@@ -206,9 +235,35 @@ def format_comparison(results: Mapping[str, Any], kind: str = "rms") -> str:
     return "\n\n".join(blocks)
 
 
+def format_headroom(results: Mapping[str, Any]) -> str | None:
+    """Every controller's headroom share per load case (None when no entry has one): its az_w
+    gain over the active bound's, %, '±half-width' over seeds."""
+    if not any(e.get("headroom_share_pct") is not None
+               for per in results.values() for e in per.values()):
+        return None
+    scenarios = _ordered(results)
+    names: list[str] = []
+    for scen in scenarios:
+        names += [c for c in results[scen] if c not in names]
+    rows = []
+    for name in names:
+        cells = []
+        for scen in scenarios:
+            entry = results[scen].get(name)
+            share = None if entry is None else entry.get("headroom_share_pct")
+            ci = None if entry is None else entry.get("headroom_share_pct_ci95")
+            cells.append(_fmt_pct(share) if ci is None else f"{_fmt_pct(share)} ±{ci:.1f}")
+        rows.append([name] + cells)
+    title = (f"Share of the headroom, %: az_w gain over {ACTIVE_BOUND}'s (the ideal active "
+             f"actuator; gain = -change of az_w RMS vs passive; 100 = the bound; {DASH}: the "
+             "bound did not run or gains nothing)")
+    return title + "\n" + _table(["Controller"] + scenarios, rows)
+
+
 def format_report(results: Mapping[str, Any]) -> str:
-    """The full text report: passive absolute tables, then Tables 4.1/4.2 per controller and
-    the side-by-side comparison when more than one controller ran."""
+    """The full text report: passive absolute tables, then Tables 4.1/4.2 per controller, the
+    side-by-side comparison when more than one controller ran, and the headroom shares when
+    the active bound ran."""
     controllers: list[str] = []
     for per in results.values():
         controllers += [c for c in per if c not in controllers]
@@ -221,6 +276,9 @@ def format_report(results: Mapping[str, Any]) -> str:
     if len(others) > 1:
         parts.append(format_comparison(results, "rms"))
         parts.append(format_comparison(results, "ma"))
+    headroom = format_headroom(results)
+    if headroom:
+        parts.append(headroom)
     note = seeds_note(results)
     return "\n\n".join(([note] if note else []) + parts) + "\n"
 

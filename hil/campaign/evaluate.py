@@ -10,6 +10,9 @@ the ``evaluate --json`` layout (docs/evaluation.md) with ``metrics`` and ``chang
 means over the seeds (lists per wheel elementwise), ``change_pct_ci95`` the half-widths of their
 95 % t-intervals (None for one seed or a zero passive value) and ``seeds`` the seeds used. Each
 run's change is against the passive truck on its own seed (paired), as in the campaign summary.
+``headroom_share_pct`` is the mean over the seeds of the entry's share of the headroom on each
+seed (hil.report.headroom_share against the active bound's run on the same seed) and
+``headroom_share_pct_ci95`` its half-width; both None where the bound did not run.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from hil.campaign.spec import PASSIVE, Campaign, SpecError, campaign_from_dict
 from hil.campaign.stats import mean_ci95
 from hil.campaign.table import unflatten_metrics
 from hil.metrics import change_pct
+from hil.report import ACTIVE_BOUND, headroom_share
 
 
 def evaluate_spec(controllers: Sequence[str], scenarios: Sequence[str], seeds: Iterable[int],
@@ -74,9 +78,13 @@ def evaluate_results(campaign: Campaign, rows: Sequence[dict[str, Any]]
     for (scenario, label), items in groups.items():
         metrics, _ = _aggregate([m for _, m, _ in items])
         change, ci = _aggregate([c for _, _, c in items])
+        bound = {s: c for s, _, c in groups.get((scenario, ACTIVE_BOUND), [])}
+        share = mean_ci95([headroom_share(c, bound[s]) if s in bound else None
+                           for s, _, c in items])
         out.setdefault(scenario, {})[label] = {
             "metrics": metrics, "change_pct": change, "change_pct_ci95": ci,
-            "seeds": [s for s, _, _ in items]}
+            "seeds": [s for s, _, _ in items], "headroom_share_pct": share.mean,
+            "headroom_share_pct_ci95": share.ci95}
     return out
 
 

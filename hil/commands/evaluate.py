@@ -1,6 +1,6 @@
 """``truck-hil evaluate``: the five load cases of thesis Section 4.1, tables like Tables 4.1-4.2.
 
-    truck-hil evaluate [--controller NAME|all] [--params FILE] [--design-params FILE] [--json]
+    truck-hil evaluate [--controller NAME[,NAME...]|all] [--params FILE] [--design-params FILE] [--json]
         [--plots DIR] [--scenarios random-road bump-single ...]
         [--seeds 0-9 [--workers N | --scheduler tcp://HOST:8786] [--out DIR]]
 
@@ -13,6 +13,12 @@ LocalCluster with one worker process per core, or --scheduler), each controller 
 passive truck on its own seed; the tables give the mean and ±95 % CI over the seeds, the JSON
 keeps "metrics" and "change_pct" as means and adds "change_pct_ci95" (half-widths) and "seeds".
 Without --seeds the one road of --seed runs in this process, as before.
+
+Reference rows: active-lq (the ideal active actuator, run on plant dampers="active" because the
+controller declares it) is the physical bound; every entry gets "headroom_share_pct", its az_w
+gain over active-lq's in % (with --seeds the mean over seeds and "headroom_share_pct_ci95"),
+None when active-lq did not run (it does with --controller all or e.g. mpc,active-lq), and the
+text report ends with a table of the shares.
 """
 
 from __future__ import annotations
@@ -36,14 +42,19 @@ from plant.scenarios import SCENARIOS
 
 
 def _controllers(name: str) -> list[str]:
+    """--controller: a name, 'all', or names separated by commas (e.g. mpc,active-lq: a
+    controller beside the active bound for its headroom share); passive is always run."""
     _, _, known, _ = sim._backend()
-    if name == "all":
-        return [c for c in known if c != PASSIVE]
-    if name == PASSIVE:
-        return []
-    if name in known:
-        return [name]
-    raise CommandError(f"unknown controller {name!r}; valid: all, {', '.join(known)}")
+    out: list[str] = []
+    for part in name.split(","):
+        part = part.strip()
+        if part == "all":
+            out += [c for c in known if c != PASSIVE]
+        elif part in known:
+            out += [part] if part != PASSIVE else []
+        elif part != PASSIVE:
+            raise CommandError(f"unknown controller {part!r}; valid: all, {', '.join(known)}")
+    return list(dict.fromkeys(out))
 
 
 def _over_seeds(args: argparse.Namespace, controllers: list[str], scenarios: list[str]) -> int:
@@ -76,7 +87,7 @@ def _over_seeds(args: argparse.Namespace, controllers: list[str], scenarios: lis
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from hil.report import scenario_results
+    from hil.report import add_headroom_shares, scenario_results
 
     params, design = load_truck(args)
     controllers = _controllers(args.controller)
@@ -92,7 +103,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         trajs = run_scenario(scen, controllers, params, design, args, progress)
         results[scen] = scenario_results(trajs)
         plots(trajs, scen, args.plots, progress)
-    emit(results, args)
+    emit(add_headroom_shares(results), args)
     return 0
 
 
@@ -109,7 +120,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="run all load cases and print Tables 4.1/4.2",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", default="all",
-                   help="controller name, or 'all' for every registered one (default all)")
+                   help="controller name, names separated by commas (mpc,active-lq), or "
+                        "'all' for every registered one (default all)")
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS,
                    metavar="NAME", help=f"load cases (default all: {', '.join(SCENARIOS)})")
     add_common_arguments(p)

@@ -105,6 +105,8 @@ def run_scenario(scenario: str, controllers: Sequence[str], params: TruckParams,
                  design: TruckParams | None, args: argparse.Namespace,
                  progress: Progress | None = None) -> dict[str, Trajectory]:
     """Run the passive reference and every controller on one load case: {name: Trajectory}."""
+    from controller.base import actuator_of
+
     run_closed_loop, make_controller, _, dt = _backend()
     try:
         exc = build_scenario(scenario, params, dt, road_class=args.road_class,
@@ -119,7 +121,8 @@ def run_scenario(scenario: str, controllers: Sequence[str], params: TruckParams,
             ctrl = make_controller(name, params, design_params=design)
         except (KeyError, ValueError) as err:
             raise CommandError(f"controller {name!r}: {err}") from err
-        dampers = "passive" if name == PASSIVE else "semi-active"
+        # the passive truck, else the damper the controller declares (active-lq: active)
+        dampers = "passive" if name == PASSIVE else actuator_of(ctrl)
         tr = run_closed_loop(params, exc, ctrl, dampers=dampers, dt_ctrl=DT_CTRL, tau_c=TAU_C)
         tr.scenario, tr.controller = scenario, name
         trajs[name] = tr

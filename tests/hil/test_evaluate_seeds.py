@@ -47,10 +47,13 @@ def test_one_seed_on_the_engine_equals_the_plain_evaluate(capsys):
                             capsys)
     assert code == 0, err
     a, b = json.loads(plain), json.loads(seeded)
-    assert set(a["random-road"]["skyhook"]) == {"metrics", "change_pct"}  # as before
+    # as before, plus the headroom share (None: active-lq did not run)
+    assert set(a["random-road"]["skyhook"]) == {"metrics", "change_pct", "headroom_share_pct"}
     for ctrl in ("passive", "skyhook"):
         e = b["random-road"][ctrl]
-        assert set(e) == {"metrics", "change_pct", "change_pct_ci95", "seeds"}
+        assert set(e) == {"metrics", "change_pct", "change_pct_ci95", "seeds",
+                          "headroom_share_pct", "headroom_share_pct_ci95"}
+        assert e["headroom_share_pct"] is None and e["headroom_share_pct_ci95"] is None
         assert e["seeds"] == [0]
         assert e["metrics"] == a["random-road"][ctrl]["metrics"]  # bit for bit
         assert e["change_pct"] == a["random-road"][ctrl]["change_pct"]
