@@ -30,7 +30,7 @@ from dbc import database as dbm
 from dbc.codec import Codec, SignalRangeError, _Group, _message
 from dbc.e2e import COUNTER_MODULUS
 from dbc.receiver import FrameResult
-from plant.preview import RoadPreview
+from plant.preview import PreviewParams, RoadPreview
 
 POINTS: tuple[tuple[int, ...], ...] = ((0, 1), (2, 3, 4), (5, 6, 7), (8, 9, 10))
 MAX_POINTS = 11  # per track
@@ -228,3 +228,31 @@ class PreviewAssembler:
             self.last_error = repr(exc)
             self._pending.clear()
             return None
+
+
+def wire_problem(params: PreviewParams, codec: Codec, period: float = dbm.CYCLE) -> str | None:
+    """Why a preview sensor cannot go on the wire (None: it can). period: s, state cycle."""
+    pc_lay = codec.layouts[dbm.PREVIEW_MESSAGES[0]]
+    rate = 1.0 / pc_lay.cycle_time
+    if params.oracle:
+        return (f"{params.source_file or 'preview'}: the oracle preview is offline only (the "
+                f"wire carries at most {rate:g} profiles/s)")
+    where = params.source_file or "preview"
+    if params.update_rate > rate * (1 + 1e-9):
+        return (f"{where}: update_rate = {params.update_rate:g} Hz is above the DBC's "
+                f"{rate:g} profiles/s (RoadPreview1..4 every {1e3 * pc_lay.cycle_time:g} ms, "
+                "the rest of the 40 % bus budget)")
+    if params.n_points > MAX_POINTS:
+        return (f"{where}: range / spacing gives {params.n_points} points per track; the DBC "
+                f"carries at most {MAX_POINTS}")
+    step = float(pc_lay.scales[pc_lay.index("preview_spacing")])
+    q = params.spacing / step
+    if abs(q - round(q)) > 1e-6 * max(q, 1.0) or params.spacing > float(
+            pc_lay.hi[pc_lay.index("preview_spacing")]):
+        return f"{where}: spacing = {params.spacing:g} m is not a multiple of {step:g} m " \
+               f"up to {float(pc_lay.hi[pc_lay.index('preview_spacing')]):g} m"
+    age_max = float(pc_lay.hi[pc_lay.index("preview_age")])
+    if params.latency + 2 * period > age_max + 1e-9:
+        return (f"{where}: latency = {params.latency:g} s: the age on the wire (latency plus "
+                f"up to two state cycles) must stay within {age_max:g} s")
+    return None

@@ -92,12 +92,15 @@ from dbc.codec import (
     CommandMode,
     DamperMode,
     DamperStatus,
+    SignalRangeError,
     TruckStateFrame,
 )
+from dbc.preview import PreviewCodec, wire_problem
 from dbc.receiver import FrameReceiver
 from plant.damper_region import PassivityRegion
 from plant.excitation import Excitation
 from plant.params import TruckParams
+from plant.preview import PreviewParams, PreviewSensor, RoadPreview, sensor_for
 from plant.state import DEFL_RATE, N_STATES
 from plant.trajectory import Trajectory
 from plant.truck import I_LAG, TruckPlant
@@ -253,10 +256,21 @@ class PlantNode:
 
     def __init__(self, params: TruckParams, excitation: Excitation, bus: can.BusABC,
                  config: NodeConfig | None = None, codec: Codec | None = None,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None,
+                 preview: PreviewSensor | PreviewParams | None = None) -> None:
         self.params, self.exc, self.bus = params, excitation, bus
         self.cfg = cfg = config or NodeConfig()
         self.codec = codec or Codec()
+        # road preview sensor (plant/preview.py): its profiles go out as RoadPreview1..4
+        self.preview = sensor_for(preview, excitation)
+        if self.preview is not None:
+            why = wire_problem(self.preview.params, self.codec, cfg.period)
+            if why:
+                raise NodeConfigError(why)
+        self._pcodec = PreviewCodec(self.codec)
+        self._preview_last = -1  # index of the newest profile sent
+        self.previews_sent = 0
+        self.previews_out_of_range = 0  # sent invalid: a height outside the DBC range
         self.stop = stop or threading.Event()
         self.plant = TruckPlant(params, "semi-active")
         self.region = PassivityRegion.from_params(params.dampers)
@@ -564,6 +578,27 @@ class PlantNode:
         self._n_next = n + 1
         return t_sent
 
+    def _send_preview(self, t_sim: float) -> None:
+        """After state n: the newest profile delivered by t_sim, if not sent yet, with its age
+        at the next state cycle (the daemon dates it there: dbc/preview.py)."""
+        sensor = self.preview
+        assert sensor is not None
+        i = sensor.index_at(t_sim)
+        if i < 0 or i == self._preview_last:
+            return
+        self._preview_last = i
+        prof = sensor.profile(i)
+        age = t_sim + self.cfg.period - prof.t
+        try:
+            msgs = self._pcodec.encode(prof, i, age)
+        except SignalRangeError:  # a height beyond +-0.127 m: say so rather than clip
+            self.previews_out_of_range += 1
+            msgs = self._pcodec.encode(RoadPreview(t=prof.t, ds=prof.ds, heights=np.zeros_like(
+                prof.heights), valid=False), i, age)
+        for m in msgs:
+            self._send(m)
+        self.previews_sent += 1
+
     # -- the run ----------------------------------------------------------------------------
     def on_instant(self, n: int, k: int, t_sim: float, s: np.ndarray, send: bool = True) -> None:
         """Control instant n (plant sample k, simulated time t_sim, plant state s): wait for
@@ -630,6 +665,8 @@ class PlantNode:
                 self._t_prev_send = time.monotonic()
             if realtime:
                 self.send_lateness.append(t_sent - self._wall_offset - due)
+            if self.preview is not None:
+                self._send_preview(t_sim)
         if n % self.status_every == 0:
             self._status(s)
         if send and realtime and cfg.answer_wait:
@@ -735,6 +772,8 @@ class PlantNode:
             "busy_cpu_ms": percentiles_ms(self.busy_cpu.values()),
             "tx_errors": self.tx_errors,
             "other_frames": self.other_frames,
+            "previews_sent": self.previews_sent,
+            "previews_out_of_range": self.previews_out_of_range,
             "lockstep_wait_s": self.waits,
             "realiased_commands": self.realiased,
             "realiased_applied": self.realiased_applied,

@@ -34,6 +34,7 @@ def _plant(args: argparse.Namespace) -> int:
     from hil.plant_node import PLANT_RECEIVE_IDS, NodeConfig, NodeConfigError, PlantNode
     from hil.report import to_json
     from plant.params import ParamsError, load_params
+    from plant.preview import load_preview
     from plant.scenarios import SCENARIOS, build_scenario
 
     def fail(code: int, msg: str) -> int:
@@ -52,6 +53,7 @@ def _plant(args: argparse.Namespace) -> int:
                          slip_after=(None if args.slip_after_ms is None
                                      else args.slip_after_ms / 1e3),
                          end_on_stop=args.end_on_signal, lockstep_wait=args.lockstep_wait)
+        preview = None if args.preview is None else load_preview(args.preview)
     except (ParamsError, ValueError, NodeConfigError) as err:
         return fail(2, f"error: {err}")
     try:
@@ -60,7 +62,7 @@ def _plant(args: argparse.Namespace) -> int:
     except BusConfigError as err:
         return fail(3, f"bus error: {err}")
     try:
-        node = PlantNode(params, exc, bus, cfg)
+        node = PlantNode(params, exc, bus, cfg, preview=preview)
     except NodeConfigError as err:
         bus.shutdown()
         return fail(2, f"error: {err}")
@@ -111,6 +113,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="seconds after the settling (default: the load case's own)")
     p.add_argument("--settle", type=float, default=5.0, help="seconds of settling (default 5)")
     p.add_argument("--seed", type=int, default=0, help="random-road seed (default 0)")
+    p.add_argument("--preview", metavar="FILE", default=None,
+                   help="emulate a road preview sensor from this YAML (e.g. "
+                        "plant/params/preview.yaml) and send its profiles as RoadPreview1..4 "
+                        "(default: no preview sensor)")
     p.add_argument("--command-timeout-cycles", type=int, default=2,
                    help="missed actuation instants before the fail-safe law (default 2)")
     p.add_argument("--tau-c", type=float, default=0.005,
