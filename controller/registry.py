@@ -69,6 +69,7 @@ CONTROLLERS: dict[str, Factory] = {
     "active-lq": _baseline("active-lq"),
     "mpc": _mpc("ipm"),
     "mpc-osqp": _mpc("osqp"),
+    "mpc-daqp": _mpc("daqp"),
     "mpc-c": _mpc_c,
 }
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.design_model import DesignModel, DesignOptions, build_design_model
+from controller.mpc.daqp_solver import DaqpSolver
 from controller.mpc.formulation import PRESETS, TUNED_SETTINGS, MpcFormulation, MpcSettings
 from controller.mpc.ipm import InteriorPointSolver, SolveResult
 from controller.mpc.osqp_solver import OsqpSolver
@@ -53,8 +54,9 @@ class MpcController:
                  solver: str = "ipm", settings: MpcSettings | None = None,
                  design_options: DesignOptions | None = None,
                  time_budget_s: float | None = None, keep_history: bool = False) -> None:
-        if solver not in ("ipm", "osqp"):
-            raise ValueError(f"MpcController: solver must be 'ipm' or 'osqp', got {solver!r}")
+        if solver not in ("ipm", "osqp", "daqp"):
+            raise ValueError(f"MpcController: solver must be 'ipm', 'osqp' or 'daqp', got "
+                             f"{solver!r}")
         self.params = params
         self.design_params = design_params if design_params is not None else load_params()
         self.settings = st = settings or TUNED_SETTINGS
@@ -64,10 +66,12 @@ class MpcController:
         self.road_estimator = (RoadEstimator(self.formulation, st.road)
                                if st.road is not None else None)
         self.solver_name = solver
-        self.name = "mpc" if solver == "ipm" else "mpc-osqp"
+        self.name = {"ipm": "mpc", "osqp": "mpc-osqp", "daqp": "mpc-daqp"}[solver]
         if solver == "ipm":
-            self.solver: InteriorPointSolver | OsqpSolver = InteriorPointSolver(
+            self.solver: InteriorPointSolver | OsqpSolver | DaqpSolver = InteriorPointSolver(
                 mu=st.mu, eta=st.eta, n_max=st.n_max)
+        elif solver == "daqp":
+            self.solver = DaqpSolver(self.formulation)
         else:
             self.solver = OsqpSolver(self.formulation)
         self.time_budget_s = time_budget_s
@@ -114,7 +118,7 @@ class MpcController:
         self.last_result = None
         if self.road_estimator is not None:
             self.road_estimator.reset()
-        if isinstance(self.solver, OsqpSolver):
+        if isinstance(self.solver, OsqpSolver | DaqpSolver):
             self.solver.reset()
 
     def passive_force(self, v: np.ndarray) -> np.ndarray:
