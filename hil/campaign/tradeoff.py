@@ -1,6 +1,6 @@
 """Trade-off study: 1-D gain and weight lines of every controller family on the campaign engine.
 
-    spec = load_tradeoff_spec("examples/tradeoff.yaml")
+    spec = load_tradeoff_spec("examples/tradeoff/tradeoff.yaml")
     result = run_tradeoff(spec, "docs/img", cache="out/tradeoff")
 
 The spec (docs/tradeoff.md) is data: a road, seeds, and a list of families, each a registered

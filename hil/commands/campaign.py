@@ -11,8 +11,8 @@ runs/*.parquet (one row a run), summary.json, summary.txt, tradeoff_*.png.
 
     truck-hil campaign tradeoff --out docs/img [--seeds 0-4] [--quick] ...
 
-runs the trade-off study of examples/tradeoff.yaml instead (hil/commands/campaign_tradeoff.py,
-docs/tradeoff.md).
+runs the trade-off study of examples/tradeoff/tradeoff.yaml instead
+(hil/commands/campaign_tradeoff.py, docs/tradeoff.md).
 """
 
 from __future__ import annotations

@@ -1,12 +1,13 @@
 """``truck-hil campaign tradeoff``: the trade-off figures from one spec (docs/tradeoff.md).
 
-    truck-hil campaign tradeoff --out docs/img [--spec examples/tradeoff.yaml]
-        [--cache out/tradeoff] [--seeds 0-4] [--duration S] [--quick]
+    truck-hil campaign tradeoff --out docs/img [--spec examples/tradeoff/tradeoff.yaml]
+        [--cache out/tradeoff/VERSION] [--seeds 0-4] [--duration S] [--quick]
         [--workers N | --scheduler tcp://HOST:8786] [--rerun] [--json] [--no-progress]
 
 The word ``tradeoff`` in place of SPEC.yaml selects this mode of ``truck-hil campaign`` (a
-spec file of that name: ``./tradeoff``). Runs are kept in --cache (Parquet, one row a run) and
-not run again; written into --out: tradeoff_az_tyre.png, tradeoff_az_ax.png,
+spec file of that name: ``./tradeoff``). Runs are kept in --cache (Parquet, one row a run; by
+default one folder per ``git describe``, since the engine keys a run by its inputs, not by the
+code) and not run again; written into --out: tradeoff_az_tyre.png, tradeoff_az_ax.png,
 tradeoff_points.json, tradeoff_points.csv. stdout: one line a point (or the points JSON);
 families whose controller is not registered are named on stderr. No ``register``: the
 campaign command (hil/commands/campaign.py) adds these options and dispatches here.
@@ -22,8 +23,8 @@ from hil.commands.simulate import CommandError
 
 MODE = "tradeoff"
 ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_SPEC = ROOT / "examples" / "tradeoff.yaml"
-DEFAULT_CACHE = Path("out") / "tradeoff"
+DEFAULT_SPEC = ROOT / "examples" / "tradeoff" / "tradeoff.yaml"
+CACHE_ROOT = Path("out") / "tradeoff"  # default cache: CACHE_ROOT / <git describe>
 OPTIONS = ("tradeoff_spec", "cache", "seeds", "duration", "quick")
 
 
@@ -33,7 +34,8 @@ def add_tradeoff_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--spec", dest="tradeoff_spec", metavar="FILE", default=None,
                    help=f"trade-off spec (default {DEFAULT_SPEC.relative_to(ROOT)})")
     g.add_argument("--cache", metavar="DIR", default=None,
-                   help=f"results table of the runs, reused (default {DEFAULT_CACHE})")
+                   help=f"results table of the runs, reused (default {CACHE_ROOT}/VERSION, "
+                        f"VERSION the checkout's git describe)")
     g.add_argument("--seeds", nargs="+", metavar="SEEDS", default=None,
                    help="random-road seeds, ints or ranges A-B (default: the spec's)")
     g.add_argument("--duration", type=float, default=None,
@@ -56,7 +58,7 @@ def run_tradeoff_command(args: argparse.Namespace) -> int:
     import json
 
     from hil.campaign import SpecError
-    from hil.campaign.engine import check_engine_options
+    from hil.campaign.engine import check_engine_options, project_version
     from hil.campaign.evaluate import parse_seed_args
     from hil.campaign.tradeoff import (
         format_points,
@@ -75,7 +77,8 @@ def run_tradeoff_command(args: argparse.Namespace) -> int:
     except ValueError as err:  # SpecError included
         raise CommandError(str(err)) from err
     try:
-        result = run_tradeoff(spec, args.out, cache=args.cache or DEFAULT_CACHE,
+        cache = args.cache or CACHE_ROOT / project_version()
+        result = run_tradeoff(spec, args.out, cache=cache,
                               scheduler=args.scheduler, workers=args.workers,
                               rerun=args.rerun, progress=not args.no_progress)
     except SpecError as err:  # from the plan, before any run

@@ -1,6 +1,7 @@
 # Trade-off study (truck-hil campaign tradeoff, docs/tradeoff.md): 1-D lines through each
 # family's tuned setting on the random road, loaded truck, every setting on every seed and
 # paired with the passive truck on the same seed.
+# (In its own folder: examples/*.yaml are campaign specs, tests/hil/test_campaign.py checks them.)
 name: tradeoff
 seeds: 0-2
 road: {road_class: B, speed: 70, duration: null, params: null}  # duration null: the 50 s road
