@@ -115,6 +115,7 @@ def _gap(formulation, qps: list, ipm: list, daqp: list) -> dict[str, float]:
             "ipm_u0_diff_own_pattern_p99_n": _pct(du_own, 99),
             "daqp_below_ipm_p50": _pct(dv, 50), "daqp_below_ipm_min": float(np.min(dv)),
             "daqp_below_ipm_share": float(np.mean(np.asarray(dv) > 1e-9)),
+            "daqp_above_ipm_qps": int(np.sum(np.asarray(dv) < -1e-9)),
             "u0_diff_daqp_ipm_p50_n": _pct(du, 50), "u0_diff_daqp_ipm_p99_n": _pct(du, 99),
             "qps_compared": len(short)}
 
@@ -183,8 +184,9 @@ def format_report(report: dict) -> str:
                      f"differs by p50 {g['ipm_u0_diff_own_pattern_p50_n']:.0f} / p99 "
                      f"{g['ipm_u0_diff_own_pattern_p99_n']:.0f} N")
         lines.append(f"daqp (switched) vs IP: objective lower on "
-                     f"{100 * g['daqp_below_ipm_share']:.1f} % of the QPs (by p50 "
-                     f"{g['daqp_below_ipm_p50']:.3g}, least {g['daqp_below_ipm_min']:.3g}), "
+                     f"{100 * g['daqp_below_ipm_share']:.2f} % of the QPs (by p50 "
+                     f"{g['daqp_below_ipm_p50']:.3g}), higher on {g['daqp_above_ipm_qps']} (by "
+                     f"at most {-min(g['daqp_below_ipm_min'], 0.0):.3g}), "
                      f"u_0 differs by p50 {g['u0_diff_daqp_ipm_p50_n']:.0f} / p99 "
                      f"{g['u0_diff_daqp_ipm_p99_n']:.0f} N")
     lines.append("(wall time around solve() only; cpu = thread CPU time; every solver on every "
