@@ -77,6 +77,7 @@ class MpcController:
         self.time_budget_s = time_budget_s
         self.keep_history = keep_history
         self.b_pass = self.model.b_pass
+        self.preview = None  # an object with road_forces(meas, formulation) -> R or None
         self.stats = MpcStats()
         self._u_prev = np.zeros(4)
         self._z = np.zeros(self.formulation.n_internal)  # lag / ISO filter states (model)
@@ -121,6 +122,12 @@ class MpcController:
         if isinstance(self.solver, OsqpSolver | DaqpSolver):
             self.solver.reset()
 
+    def road_forces(self, meas: Measurement) -> np.ndarray | None:
+        """R of controller/mpc/preview.py (normalised road forces over the preview) for this
+        cycle, from ``self.preview`` (None: no preview known, the QP predicts with R = 0)."""
+        src = self.preview
+        return None if src is None else src.road_forces(meas, self.formulation)
+
     def passive_force(self, v: np.ndarray) -> np.ndarray:
         """Passive emulation saturated onto the damper's region (the fallback), N."""
         return self.region.saturate(v, -self.b_pass * v)
@@ -140,7 +147,11 @@ class MpcController:
         z_now = self._z
         if finite:
             try:
-                qp = self.formulation.qp(x, self._u_prev / self.formulation.u_max, v, self._z)
+                f, u_prev_n = self.formulation, self._u_prev / self.formulation.u_max
+                if f.n_preview:
+                    qp = f.qp(x, u_prev_n, v, self._z, self.road_forces(meas))
+                else:
+                    qp = f.qp(x, u_prev_n, v, self._z)
                 res = self.solver.solve(qp, self.time_budget_s)
                 self.last_result = res
                 st.last_iterations, st.last_solve_time = res.iterations, res.elapsed

@@ -49,6 +49,8 @@ from controller.design_model import (
     StateSpace,
 )
 from controller.mpc.prediction import TAILS, RoadSettings, prediction_model
+from controller.mpc.preview import discretise_input as _discretise_input
+from controller.mpc.preview import preview_steps, road_columns
 from plant.damper_region import PassivityRegion
 from plant.state import DEFL, DEFL_RATE
 
@@ -104,6 +106,10 @@ class MpcSettings:
     rs_margin: float = 0.0  # m, subtracted from the rattle space (bump-stop onset)
     min_box_width: float = 1e-4  # normalised; narrower u_0 boxes are widened (then clipped)
     damper_lag: bool = True  # model the damper's first-order force lag (dampers.time_constant)
+    # What the passivity rows of steps k >= 1 constrain (Eq. 3.6): 'demand' (the thesis: the
+    # optimised input u_k at v_k) or 'force' (ours, needs damper_lag: the lagged force w_k,
+    # the force the damper really applies, at v_k, for k = 1..Nu; see _passivity_rows).
+    passivity_on: str = "demand"
     iso_filters: bool = False  # append ISO 2631 Wk/Wd filters of the b-pillar accelerations
     # Beyond-thesis prediction (controller/mpc/prediction.py): the law assumed for k > Nu
     # ('passive': Eq. 3.2, c_b = 1; 'lq': the unconstrained LQ of these weights, Eq. T.1) with
@@ -112,8 +118,14 @@ class MpcSettings:
     tail_r_scale: float = 10.0
     tail_bpillar_scale: float = 0.5
     road: RoadSettings | None = None
+    preview_s: float = 0.0  # s, road-force preview over the horizon (0: none; preview.py)
 
     def __post_init__(self) -> None:
+        if self.passivity_on not in ("demand", "force") or (
+                self.passivity_on == "force" and not self.damper_lag):
+            raise ValueError(f"MpcSettings: passivity_on must be 'demand' or 'force' (the "
+                             f"latter with damper_lag), got {self.passivity_on!r}, "
+                             f"damper_lag={self.damper_lag}")
         if self.tail not in TAILS or self.tail_r_scale <= 0 or self.tail_bpillar_scale < 0:
             raise ValueError(f"MpcSettings: tail must be one of {', '.join(TAILS)} with "
                              f"tail_r_scale > 0, tail_bpillar_scale >= 0; got {self.tail!r}, "
@@ -319,13 +331,25 @@ class MpcFormulation:
             if st.tau_c > st.ts:
                 raise ValueError("MpcSettings: damper_lag needs tau_c <= ts")
             sys0, sysp = _with_lag(sys0, tau), _with_lag(sysp, tau)
+        # road-force input columns (preview, controller/mpc/preview.py): (E, D_r) per system
+        road0 = road_columns(model, sys0, st.iso_filters, _with_iso_filters)
+        roadp = road_columns(model, sysp, st.iso_filters, _with_iso_filters)
         if st.iso_filters:
             sys0, sysp = _with_iso_filters(sys0), _with_iso_filters(sysp)
         else:
             sys0, sysp = _pad_outputs(sys0), _pad_outputs(sysp)
         self.nx = nx = sys0.A.shape[0]  # 22 (+4 damper lag states) (+9 ISO filter states)
         self.n_internal = nx - 22  # states the controller tracks itself (not measured)
+        self.n_preview = npv = preview_steps(st)  # road-force blocks of R, 4 each
+        self.n_road_in = nr = 4 * (npv + 1) if npv else 0
+        self.nxe = nxe = nx + nr  # x0 extended by R (the preview as known "initial state")
         self.A_tau, self.B_tau = sys0.discretise(st.tau_c)  # Eq. 3.1
+        self.E_tau = self.E0 = self.Ep = np.zeros((nx, 4))
+        self.Dr0, self.Drp = road0[1], roadp[1]  # outputs' direct road-force terms
+        if npv:
+            self.E_tau = _discretise_input(sys0.A, road0[0], st.tau_c)
+            self.E0 = _discretise_input(sys0.A, road0[0], st.ts)
+            self.Ep = _discretise_input(sysp.A, roadp[0], st.ts)
         # rest of the cycle after the new command starts to act (for the internal states)
         self._A_rest: np.ndarray = np.eye(nx)
         self._B_rest: np.ndarray = np.zeros((nx, 4))
@@ -336,24 +360,42 @@ class MpcFormulation:
         self.C0, self.D0, self.Cp = sys0.C, sys0.D, sysp.C
         w2 = np.concatenate([st.weights.outputs(), st.weights.iso_outputs()]) ** 2
         # Condensed prediction (Eq. 3.3-3.4), accumulated step by step; never stored per cycle.
-        Phi = np.eye(nx)
+        # With preview, Phi maps the extended x0e = [x0, R]: R's block 1 + k is the road force
+        # of step k (held from the last block on, Eq. P.1), so every x0 matrix below gets R's
+        # columns and the per-cycle products stay the same.
+        Phi = np.eye(nx, nxe)
         Gam = np.zeros((nx, n_u))
         H = np.eye(n_u) * st.weights.u**2
-        F = np.zeros((nx, n_u))
-        Mdx = np.zeros((4 * ny, nx))  # deflection rows (Eq. 3.22)
+        F = np.zeros((nxe, n_u))
+        Mdx = np.zeros((4 * ny, nxe))  # deflection rows (Eq. 3.22)
         MdU = np.zeros((4 * ny, n_u))
-        Mvx = np.zeros((4 * nu, nx))  # damper-velocity rows over the input horizon (Eq. 3.15)
+        Mvx = np.zeros((4 * nu, nxe))  # damper-velocity rows over the input horizon (Eq. 3.15)
         MvU = np.zeros((4 * nu, n_u))
+        lag = [i for i, name in enumerate(sys0.state_names) if name.startswith("lag_")]
+        Mgx = np.zeros((4 * nu, nxe))  # steps 1..Nu: damper velocity and lagged force rows
+        MgU = np.zeros((4 * nu, n_u))
+        Mwx = np.zeros((4 * nu, nxe))
+        MwU = np.zeros((4 * nu, n_u))
         for k in range(ny):
+            blk = nx + 4 * (1 + min(k, npv - 1))  # R columns of step k's road force
+            if 1 <= k <= nu:
+                sl = slice(4 * k - 4, 4 * k)
+                Mgx[sl], MgU[sl] = Phi[DEFL_RATE], Gam[DEFL_RATE]
+                if lag:
+                    Mwx[sl], MwU[sl] = Phi[lag], Gam[lag]
             if k < nu:
                 C, D = self.C0, self.D0
                 Eu = np.zeros((4, n_u))
                 Eu[:, 4 * k:4 * k + 4] = np.eye(4)
                 My_x, My_U = C @ Phi, C @ Gam + D @ Eu
+                if npv:
+                    My_x[:, blk:blk + 4] += road0[1]
                 Mvx[4 * k:4 * k + 4], MvU[4 * k:4 * k + 4] = Phi[DEFL_RATE], Gam[DEFL_RATE]
             else:
                 C = self.Cp
                 My_x, My_U = C @ Phi, C @ Gam
+                if npv:
+                    My_x[:, blk:blk + 4] += roadp[1]
             H += My_U.T @ (w2[:, None] * My_U)
             F += My_x.T @ (w2[:, None] * My_U)
             Mdx[4 * k:4 * k + 4], MdU[4 * k:4 * k + 4] = Phi[DEFL], Gam[DEFL]
@@ -361,44 +403,45 @@ class MpcFormulation:
                 Gam = self.A0 @ Gam
                 Gam[:, 4 * k:4 * k + 4] += self.B0
                 Phi = self.A0 @ Phi
+                if npv:
+                    Phi[:, blk:blk + 4] += self.E0
             else:
                 Gam, Phi = self.Ap @ Gam, self.Ap @ Phi
+                if npv:
+                    Phi[:, blk:blk + 4] += self.Ep
         self.H = 0.5 * (H + H.T)
         self.F = F
         self.Mdx, self.MdU = Mdx, MdU
         self.Md_all = np.hstack([Mdx, MdU])  # one matvec for the passive deflection prediction
         self.Mvx, self.MvU = Mvx, MvU
         self.n_outputs = N_OUTPUTS
-        # Passivity rows for steps k >= 1, groups g = (k-1)*4 + l, rows: lower, chords, cap.
-        um, inner = self.u_max, self.inner
-        alpha = np.concatenate([[-1.0], np.ones(len(inner.a)), [1.0]])
-        beta = np.concatenate([[-inner.c_min], inner.b, [0.0]]) / um
-        gamma = np.concatenate([[st.overlap], inner.a / um + st.overlap, [inner.cap / um]])
-        self.rows_per_group = r = len(alpha)
-        n_groups = 4 * (nu - 1)
-        A_plus = np.zeros((n_groups * r, n_u))
-        Bvx = np.zeros((n_groups * r, nx))
-        for gi in range(n_groups):
-            kl = gi + 4  # flat index of (k, l) in U and in the velocity rows
-            for j in range(r):
-                row = gi * r + j
-                A_plus[row] = beta[j] * MvU[kl]
-                A_plus[row, kl] += alpha[j]
-                Bvx[row] = -beta[j] * Mvx[kl]
-        self.A_plus = A_plus
-        self.Bvx = Bvx
-        self.b_const = -np.tile(gamma, n_groups)
-        self.n_groups = n_groups
+        # What each passivity group constrains, affine in (x0, U): the force f_g and the
+        # velocity v_g it must be passive at (group g = (k-1)*4 + l).
+        if st.passivity_on == "force":  # the lagged force w_k at v_k, k = 1..Nu
+            self.Mfx, self.MfU, self.Mgx, self.MgU = Mwx, MwU, Mgx, MgU
+        else:  # the demand u_k at v_k, k = 1..Nu-1
+            E = np.eye(n_u)[4:]
+            self.Mfx, self.MfU = np.zeros((n_u - 4, nxe)), E
+            self.Mgx, self.MgU = Mvx[4:], MvU[4:]
+        self.A_plus, self.Bvx, self.b_const = self._passivity_rows()
+        self.n_groups = self.A_plus.shape[0] // self.rows_per_group
         d_rs = np.array([model.params.suspension.rattle_compression_front] * 2
                         + [model.params.suspension.rattle_compression_rear] * 2) - st.rs_margin
         self.d_rs = np.tile(d_rs, ny)
+        um, inner = self.u_max, self.inner
         self.b_pass_n = model.b_pass / um  # passive coefficient in normalised force per m/s
         # Eq. 3.16 in closed form for steps k >= 1 given u_0:
         # (I + b M_v,U) U_1 = -b (M_v,x x0 + M_v,U[:, :4] u_0)  =>  U_1 = K_x x0 + K_u u_0
         bt = np.tile(self.b_pass_n, nu - 1)
-        Mi = np.eye(n_u - 4) + bt[:, None] * MvU[4:, 4:]
-        self._K_x = np.linalg.solve(Mi, -bt[:, None] * Mvx[4:])
-        self._K_u = np.linalg.solve(Mi, -bt[:, None] * MvU[4:, :4])
+        if st.passivity_on == "force":  # f_{k+1} = -b v_{k+1}, k = 1..Nu-1: rows 4.. of G
+            G = self.MfU + np.tile(self.b_pass_n, nu)[:, None] * self.MgU
+            c = self.Mfx + np.tile(self.b_pass_n, nu)[:, None] * self.Mgx
+            self._K_x = np.linalg.solve(G[4:, 4:], -c[4:])
+            self._K_u = np.linalg.solve(G[4:, 4:], -G[4:, :4])
+        else:
+            Mi = np.eye(n_u - 4) + bt[:, None] * MvU[4:, 4:]
+            self._K_x = np.linalg.solve(Mi, -bt[:, None] * Mvx[4:])
+            self._K_u = np.linalg.solve(Mi, -bt[:, None] * MvU[4:, :4])
         self._chord_a = inner.a / um + st.overlap
         self._chord_b = inner.b / um
         self._cmin_n = inner.c_min / um
@@ -416,21 +459,45 @@ class MpcFormulation:
         self._Md_all_1 = self.Md_all[4:]
         self._no_rs = (np.zeros((0, n_u)), np.zeros(0), np.zeros(0, dtype=np.int64))
 
+    def _passivity_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eq. 3.6 on every group: rows p (alpha_j f_g + beta_j v_g) + gamma_j >= 0 (lower,
+        chords, cap) with f_g = Mfx x0 + MfU U, v_g = Mgx x0 + MgU U; as (A_plus, Bvx, b_const)
+        of QpData (A_plus U - Bvx x0 is the bracket)."""
+        st, um, inner = self.settings, self.u_max, self.inner
+        alpha = np.concatenate([[-1.0], np.ones(len(inner.a)), [1.0]])
+        beta = np.concatenate([[-inner.c_min], inner.b, [0.0]]) / um
+        gamma = np.concatenate([[st.overlap], inner.a / um + st.overlap, [inner.cap / um]])
+        self.rows_per_group = r = len(alpha)
+        n_groups = self.MfU.shape[0]
+        A_plus = (alpha[None, :, None] * self.MfU[:, None, :]
+                  + beta[None, :, None] * self.MgU[:, None, :]).reshape(n_groups * r, -1)
+        Bvx = -(alpha[None, :, None] * self.Mfx[:, None, :]
+                + beta[None, :, None] * self.Mgx[:, None, :]).reshape(n_groups * r, -1)
+        return A_plus, Bvx, -np.tile(gamma, n_groups)
+
+    def group_velocity(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """(n_groups,) predicted damper velocity each passivity group's side follows, m/s."""
+        return self.Mgx @ x0 + self.MgU @ U
+
     # -- per cycle --------------------------------------------------------------------------
     def predict_x0(self, x: np.ndarray, u_prev_n: np.ndarray,
-                   z: np.ndarray | None = None) -> np.ndarray:
+                   z: np.ndarray | None = None, road: np.ndarray | None = None) -> np.ndarray:
         """Eq. 3.1: state at t_i + tau_c from the measured state x (22,), the previous command
-        and the controller's internal states z (damper lag, ISO filters; zeros if None)."""
+        and the controller's internal states z (damper lag, ISO filters; zeros if None); with
+        preview, road (n_road_in,) = R (its block 0 acts over [t_i, t_i + tau_c])."""
         if self.n_internal:
             x = np.concatenate([x, np.zeros(self.n_internal) if z is None else z])
-        return self.A_tau @ x + self.B_tau @ u_prev_n
+        x0 = self.A_tau @ x + self.B_tau @ u_prev_n
+        if road is not None and self.n_preview:
+            x0 += self.E_tau @ road[:4]
+        return x0
 
     def next_internal(self, x0: np.ndarray, u_sent_n: np.ndarray) -> np.ndarray:
         """Internal states (lag, filters) at t_{i+1} from the prediction x^0 at t_i + tau_c and
         the command just sent (acting from t_i + tau_c), normalised."""
         if not self.n_internal:
             return np.zeros(0)
-        return (self._A_rest @ x0 + self._B_rest @ u_sent_n)[22:]
+        return (self._A_rest @ x0[:self.nx] + self._B_rest @ u_sent_n)[22:]
 
     def u0_box(self, v_pred: np.ndarray, v_meas: np.ndarray | None) -> tuple[np.ndarray,
                                                                                np.ndarray]:
@@ -482,6 +549,8 @@ class MpcFormulation:
         u0 = np.array([min(max(nb * v, lo + 0.05 * (hi - lo)), hi - 0.05 * (hi - lo))
                        for nb, v, lo, hi in zip(self._neg_b_pass_n, x0[11:15].tolist(),
                                                 box_lo.tolist(), box_hi.tolist(), strict=True)])
+        if self.settings.passivity_on == "force":
+            return self._passive_emulation_force(x0, u0)
         U1 = self._K_x @ x0
         U1 += self._K_u @ u0
         v = self._Mvx_1 @ x0
@@ -503,6 +572,51 @@ class MpcFormulation:
             U[4:] = U1
             return U, side
         return self._passive_emulation_loop(x0, u0)
+
+    def _group_margins(self, x0: np.ndarray, U: np.ndarray, frac: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(side, magnitude, lo, hi) of every group at U: side = sign(v_g), magnitude
+        -side f_g, and the overlapped inner region's limits shrunk by frac of its width."""
+        v = self.Mgx @ x0 + self.MgU @ U
+        f = self.Mfx @ x0 + self.MfU @ U
+        side = np.where(v >= 0, 1.0, -1.0)
+        sv = np.abs(v)
+        lo = self._cmin_n * sv - self.settings.overlap
+        hi = np.minimum((self._chord_a + self._chord_b * sv[:, None]).min(axis=1), self._cap_n)
+        w = frac * (hi - lo)
+        return side, -side * f, lo + w, hi - w
+
+    def _passive_emulation_force(self, x0: np.ndarray, u0: np.ndarray
+                                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Eq. 3.16 for passivity_on='force': the lagged force follows -b_pass v from step 2 on
+        (w_1 is fixed by x0 and u_0), closed form; where a group's force leaves its region,
+        forward substitution that clamps each step's target force into the region."""
+        U = np.empty(self.n_u)
+        U[:4] = u0
+        U[4:] = self._K_x @ x0 + self._K_u @ u0
+        side, mag, lo, hi = self._group_margins(x0, U, 0.05)
+        if (mag[4:] > lo[4:]).all() and (mag[4:] < hi[4:]).all():
+            return U, side
+        for k in range(1, self.settings.nu):
+            g = slice(4 * k, 4 * k + 4)  # the groups of step k + 1, moved by u_k
+            cols = slice(4 * k, 4 * k + 4)
+            U[cols] = 0.0
+            fb = self.Mfx[g] @ x0 + self.MfU[g] @ U
+            vb = self.Mgx[g] @ x0 + self.MgU[g] @ U
+            Gf, Gv = self.MfU[g, cols], self.MgU[g, cols]
+            bp = self.b_pass_n
+            u_k = np.linalg.solve(Gf + bp[:, None] * Gv, -(fb + bp * vb))
+            v = vb + Gv @ u_k
+            sd = np.where(v >= 0, 1.0, -1.0)
+            sv = np.abs(v)
+            lo_k = self._cmin_n * sv - self.settings.overlap
+            hi_k = np.minimum((self._chord_a + self._chord_b * sv[:, None]).min(axis=1),
+                              self._cap_n)
+            w = 0.05 * (hi_k - lo_k)
+            target = -sd * np.clip(-sd * (fb + Gf @ u_k), lo_k + w, hi_k - w)
+            U[cols] = np.linalg.solve(Gf, target - fb)
+        side, _, _, _ = self._group_margins(x0, U, 0.0)
+        return U, side
 
     def _passive_emulation_loop(self, x0: np.ndarray, u0: np.ndarray
                                 ) -> tuple[np.ndarray, np.ndarray]:
@@ -539,11 +653,15 @@ class MpcFormulation:
         return U, p
 
     def qp(self, x: np.ndarray, u_prev_n: np.ndarray, v_meas: np.ndarray | None = None,
-           z: np.ndarray | None = None) -> QpData:
+           z: np.ndarray | None = None, road: np.ndarray | None = None) -> QpData:
         """Build the QP of one cycle from the measured relative state x (22,), the previous
-        normalised command u_prev_n (4,) and the internal states z (see predict_x0)."""
+        normalised command u_prev_n (4,), the internal states z (see predict_x0) and, with
+        preview, the normalised road forces R (n_road_in,; None: zeros). QpData.x0 is then
+        the extended [x0, R[4:]]."""
         st = self.settings
-        x0 = self.predict_x0(np.asarray(x, dtype=float), u_prev_n, z)
+        x0 = self.predict_x0(np.asarray(x, dtype=float), u_prev_n, z, road)
+        if self.n_preview:
+            x0 = np.concatenate([x0, np.zeros(self.n_road_in) if road is None else road])
         v0 = x0[DEFL_RATE]
         box_lo, box_hi = self.u0_box(v0, v_meas)
         U0, p = self.passive_emulation(x0, box_lo, box_hi)

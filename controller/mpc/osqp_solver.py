@@ -259,7 +259,7 @@ class OsqpSolver:
                     p = p_first
                 break
             if attempt == 0 and self.resolve_switch:
-                v = self.formulation.predicted_velocity(qp.x0, U)[4:]
+                v = self.formulation.group_velocity(qp.x0, U)
                 p_new = np.where(v >= 0, 1.0, -1.0)
                 if np.array_equal(p_new, p):
                     break
