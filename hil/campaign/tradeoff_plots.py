@@ -32,11 +32,9 @@ def _means(points: Sequence[Point], key: str) -> list[float]:
     return [float(p.change[key].mean or 0.0) for p in points]
 
 
-def _figure(points: Sequence[Point], front: Sequence[int], xkey: str, ykey: str, xlabel: str,
-            ylabel: str, title: str) -> Any:
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(10.5, 6.5))
+def _draw(ax: Any, points: Sequence[Point], front: Sequence[int], xkey: str,
+          ykey: str) -> None:
+    """Every family's lines, the Pareto front and the passive truck into one axes."""
     for ci, (family, lines) in enumerate(_lines(points).items()):
         colour = f"C{ci % 10}"
         for li, (knob, pts) in enumerate(lines.items()):
@@ -54,19 +52,61 @@ def _figure(points: Sequence[Point], front: Sequence[int], xkey: str, ykey: str,
                         + (" (reference)" if pts[0].reference else ""))
             for p, x, y in zip(pts, xs, ys, strict=True):
                 ax.annotate(f"{p.value:g}", (x, y), textcoords="offset points",
-                            xytext=(3, 3), fontsize=6, color=colour)
+                            xytext=(3, 3), fontsize=6, color=colour, annotation_clip=True)
     on = [points[i] for i in front]
     fx, fy = _means(on, xkey), _means(on, ykey)
-    ax.plot(fx, fy, "k--", lw=0.9, drawstyle="steps-post", label="Pareto front (all but references)")
+    ax.plot(fx, fy, "k--", lw=0.9, drawstyle="steps-post",
+            label="Pareto front (all but references)")
     ax.scatter(fx, fy, s=150, facecolors="none", edgecolors="k", linewidths=1.0)
     ax.scatter([0.0], [0.0], marker="x", s=60, color="k", zorder=5, label=PASSIVE)
     ax.axhline(0.0, color="0.8", lw=0.5, zorder=0)
     ax.axvline(0.0, color="0.8", lw=0.5, zorder=0)
-    ax.set_title(f"{title}: mean % change vs passive (paired by seed), 95 % CI", fontsize=9)
-    ax.set_xlabel(f"{xlabel}: % change vs passive")
-    ax.set_ylabel(f"{ylabel}: % change vs passive")
     ax.grid(True, color="0.92", lw=0.5)
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+
+
+def _zoom(points: Sequence[Point], xkey: str, ykey: str) -> tuple[tuple[float, float],
+                                                                  tuple[float, float]] | None:
+    """Axis limits around the candidates (the passive truck and every non-reference point,
+    CI bars included), or None when no reference point lies outside them."""
+    cand = [p for p in points if not p.reference and p.change[xkey].mean is not None
+            and p.change[ykey].mean is not None]
+    lims = []
+    for key in (xkey, ykey):
+        lo = min(float(p.change[key].mean or 0.0) - (p.change[key].ci95 or 0.0) for p in cand)
+        hi = max(float(p.change[key].mean or 0.0) + (p.change[key].ci95 or 0.0) for p in cand)
+        pad = 0.05 * (hi - lo or 1.0)
+        lims.append((lo - pad, hi + pad))
+    (x0, x1), (y0, y1) = lims
+    outside = any(not (x0 <= float(p.change[xkey].mean or 0.0) <= x1
+                       and y0 <= float(p.change[ykey].mean or 0.0) <= y1)
+                  for p in points if p.reference and p.change[xkey].mean is not None
+                  and p.change[ykey].mean is not None)
+    return (lims[0], lims[1]) if outside else None
+
+
+def _figure(points: Sequence[Point], front: Sequence[int], xkey: str, ykey: str, xlabel: str,
+            ylabel: str, title: str) -> Any:
+    """One panel; two (all points | the candidates enlarged) when a reference lies outside
+    the candidates' range."""
+    import matplotlib.pyplot as plt
+
+    zoom = _zoom(points, xkey, ykey)
+    if zoom is None:
+        fig, ax = plt.subplots(figsize=(10.5, 6.5))
+        axes = [ax]
+    else:
+        fig, axes = plt.subplots(1, 2, figsize=(16, 6.8), width_ratios=(1, 1.5))
+    for ax in axes:
+        _draw(ax, points, front, xkey, ykey)
+        ax.set_xlabel(f"{xlabel}: % change vs passive")
+        ax.set_ylabel(f"{ylabel}: % change vs passive")
+    if zoom is not None:
+        axes[0].set_title("all points", fontsize=9)
+        axes[1].set_xlim(*zoom[0])
+        axes[1].set_ylim(*zoom[1])
+        axes[1].set_title("the semi-active candidates enlarged", fontsize=9)
+    fig.suptitle(f"{title}: mean % change vs passive (paired by seed), 95 % CI", fontsize=10)
+    axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     return fig
 
