@@ -51,6 +51,25 @@ def _mpc(solver: str) -> Factory:
     return factory
 
 
+def _mpc_preview(kind: str) -> Factory:
+    """Factory for the MPC with road preview ('oracle', 'sensor', 'wheelbase'; design dict
+    options of make_mpc, 'settings' defaulting to the preview preset)."""
+
+    def factory(params: TruckParams, design: Any = None) -> Controller:
+        from controller.mpc import make_mpc
+        from controller.mpc.formulation import PRESETS
+
+        opts = dict(design) if isinstance(design, dict) else (
+            {} if design is None else {"design_params": design})
+        opts.setdefault("preset", "preview")
+        if opts.get("settings") is None:
+            opts["settings"] = PRESETS[opts["preset"]]
+        opts["preview"] = kind
+        return make_mpc(params, opts, "ipm")
+
+    return factory
+
+
 def _mpc_c(params: TruckParams, design: Any = None) -> Controller:
     """The MPC as generated C99 (controller/codegen), built with gcc and called via ctypes."""
     from controller.codegen.ctypes_controller import make_c_mpc
@@ -71,6 +90,9 @@ CONTROLLERS: dict[str, Factory] = {
     "mpc-osqp": _mpc("osqp"),
     "mpc-daqp": _mpc("daqp"),
     "mpc-c": _mpc_c,
+    "mpc-oracle": _mpc_preview("oracle"),
+    "mpc-preview": _mpc_preview("sensor"),
+    "mpc-preview-wheelbase": _mpc_preview("wheelbase"),
 }
 
 

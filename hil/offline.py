@@ -113,6 +113,8 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
     seq = 0
     if state_source is not None:
         state_source.start(plant, excitation, sub * dt, n_ctrl, n_delay)
+    if preview is None:  # the preview sensor the controller expects (None: none)
+        preview = getattr(controller, "preview_sensor", None)
     sensor = sensor_for(preview, excitation)
 
     def hook(k: int, s: np.ndarray) -> None:

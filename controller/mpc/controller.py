@@ -77,7 +77,8 @@ class MpcController:
         self.time_budget_s = time_budget_s
         self.keep_history = keep_history
         self.b_pass = self.model.b_pass
-        self.preview = None  # an object with road_forces(meas, formulation) -> R or None
+        self.preview = None  # an object with road_forces(meas, formulation) -> R, reset()
+        self.preview_sensor = None  # plant.preview.PreviewParams this controller expects
         self.stats = MpcStats()
         self._u_prev = np.zeros(4)
         self._z = np.zeros(self.formulation.n_internal)  # lag / ISO filter states (model)
@@ -119,6 +120,8 @@ class MpcController:
         self.last_result = None
         if self.road_estimator is not None:
             self.road_estimator.reset()
+        if self.preview is not None:
+            self.preview.reset()
         if isinstance(self.solver, OsqpSolver | DaqpSolver):
             self.solver.reset()
 
@@ -200,14 +203,45 @@ def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcContro
     if design is None or isinstance(design, TruckParams):
         return MpcController(params, design, solver=solver)
     if isinstance(design, dict):
-        unknown = set(design) - {"design_params", "settings", "time_budget_s", "preset"}
+        unknown = set(design) - {"design_params", "settings", "time_budget_s", "preset",
+                                 "preview"}
         if unknown:
             raise ValueError(f"mpc design options: unknown key(s) {', '.join(sorted(unknown))}")
         preset = design.get("preset", "tuned")
         if preset not in PRESETS:
             raise ValueError(f"mpc design options: preset must be one of "
                              f"{', '.join(PRESETS)}, got {preset!r}")
-        return MpcController(params, design.get("design_params"), solver=solver,
+        ctrl = MpcController(params, design.get("design_params"), solver=solver,
                              settings=design.get("settings") or PRESETS[preset],
                              time_budget_s=design.get("time_budget_s"))
+        if design.get("preview") is not None:
+            attach_preview(ctrl, design["preview"])
+        return ctrl
     raise ValueError(f"mpc design_params: expected TruckParams, dict or None, got {design!r}")
+
+
+PREVIEW_KINDS = ("oracle", "sensor", "wheelbase")
+
+
+def attach_preview(ctrl: MpcController, kind: str) -> MpcController:
+    """Give ``ctrl`` (built with MpcSettings.preview_s > 0) its road source (road_map.py) and,
+    for 'oracle' and 'sensor', the preview sensor it expects on the truck
+    (``preview_sensor``: plant/params/preview_oracle.yaml, preview.yaml; offline runs attach it,
+    hil/offline.py)."""
+    from controller.mpc.road_map import LookAheadPreview, WheelbasePreview
+    from plant.preview import DEFAULT_PREVIEW, ORACLE_PREVIEW, load_preview
+
+    if kind not in PREVIEW_KINDS:
+        raise ValueError(f"mpc design options: preview must be one of "
+                         f"{', '.join(PREVIEW_KINDS)}, got {kind!r}")
+    if not ctrl.formulation.n_preview:
+        raise ValueError("mpc design options: preview needs settings with preview_s > 0")
+    if kind == "wheelbase":
+        ctrl.preview = WheelbasePreview(ctrl)
+    else:
+        ctrl.preview = LookAheadPreview(ctrl)
+        ctrl.preview_sensor = load_preview(ORACLE_PREVIEW if kind == "oracle"
+                                           else DEFAULT_PREVIEW)
+    ctrl.name = f"mpc-{'oracle' if kind == 'oracle' else 'preview'}" + (
+        "-wheelbase" if kind == "wheelbase" else "")
+    return ctrl

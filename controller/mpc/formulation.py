@@ -38,7 +38,7 @@ Readings of the garbled equations:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -148,7 +148,11 @@ THESIS_SETTINGS = MpcSettings(damper_lag=False, iso_filters=False)
 TUNED_WEIGHTS = Weights(cab_z_acc=5.0, bpillar_z_wk=30.0, bpillar_x_wd=18.0)
 TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WEIGHTS,
                              tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05)
-PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS}
+# The tuned MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
+# mpc-preview-wheelbase): 0.3 s covers the wheelbase at 70 km/h (0.2 s) and what the preview
+# sensor still sees after its worst-case age (docs/preview.md).
+PREVIEW_SETTINGS = replace(TUNED_SETTINGS, preview_s=0.3)
+PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS}
 
 
 @dataclass(frozen=True)
@@ -355,6 +359,10 @@ class MpcFormulation:
         self._B_rest: np.ndarray = np.zeros((nx, 4))
         if st.tau_c < st.ts:
             self._A_rest, self._B_rest = sys0.discretise(st.ts - st.tau_c)
+        # one whole cycle's response to a road force held over it (t_{i-1} -> t_i)
+        self.E_cycle = self._A_rest @ self.E_tau
+        if npv and st.tau_c < st.ts:
+            self.E_cycle = self.E_cycle + _discretise_input(sys0.A, road0[0], st.ts - st.tau_c)
         self.A0, self.B0 = sys0.discretise(st.ts)  # Eq. 3.2, k <= Nu
         self.Ap, _ = sysp.discretise(st.ts)  # Eq. 3.2, k > Nu (u = 0)
         self.C0, self.D0, self.Cp = sys0.C, sys0.D, sysp.C
