@@ -193,20 +193,12 @@ class Schedule:
 def load_schedule(path: str | Path | None = None, text: str | None = None) -> Schedule:
     """A YAML schedule: ``{seed: 0, faults: [{kind: drop, frames: [state], rate: 0.01}, ...]}``
     (or just the list of faults)."""
-    import yaml
+    from plant.params.yaml_file import read_yaml
 
     src = str(path) if path is not None else "<schedule>"
-    if text is None:
-        if path is None:
-            raise FaultConfigError("load_schedule: give a path or the YAML text")
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise FaultConfigError(f"{src}: cannot read fault schedule ({exc.strerror})") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise FaultConfigError(f"{src}: not valid YAML ({exc})") from None
+    if text is None and path is None:
+        raise FaultConfigError("load_schedule: give a path or the YAML text")
+    raw = read_yaml(path, FaultConfigError, "fault schedule", text=text, source=src)
     seed = 0
     if isinstance(raw, dict):
         bad = set(raw) - {"seed", "faults"}

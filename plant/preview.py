@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from plant.excitation import Excitation
 from plant.params.loader import PARAMS_DIR, ParamsError, _leaf
+from plant.params.yaml_file import read_yaml
 
 DEFAULT_PREVIEW = PARAMS_DIR / "preview.yaml"
 ORACLE_PREVIEW = PARAMS_DIR / "preview_oracle.yaml"
@@ -159,15 +159,7 @@ def preview_from_dict(raw: Any, path: str = "<dict>") -> PreviewParams:
 def load_preview(path: str | Path | None = None) -> PreviewParams:
     """Load a preview-sensor YAML (default plant/params/preview.yaml); raise ParamsError."""
     p = Path(path) if path is not None else DEFAULT_PREVIEW
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ParamsError(f"{p}: cannot read preview sensor file ({exc.strerror})") from exc
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ParamsError(f"{p}: not valid YAML ({exc})") from exc
-    return preview_from_dict(raw, str(p))
+    return preview_from_dict(read_yaml(p, ParamsError, "preview sensor file"), str(p))
 
 
 # -- the true road ahead -------------------------------------------------------------------

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
+from plant.params.yaml_file import read_yaml
 
 # Controllers whose solve either releases the GIL (mpc-c: one ctypes call into the generated C
 # solver) or is a few numpy operations on 4-vectors: they may run in a solver thread of the
@@ -337,7 +337,7 @@ def _cross_check(cfg: DaemonConfig) -> None:
             f"periods ({14 * t.period:g} s): an answer to an older state could carry the "
             f"4-bit state_seq of a newer one (docs/dbc.md, sequence numbers); only a lockstep "
             f"plant (testing.lockstep_plant) makes older answers unambiguous")
-    _check_actuator(s, cfg.controller.name)
+    _check_offline_only(s, cfg.controller.name)
     if cfg.controller.executor == "inline":
         inj = [k for k in ("slow_seqs", "block_seqs", "nan_seqs", "active_seqs")
                if getattr(cfg.testing, k)] + (["hold_gil"] if cfg.testing.hold_gil else [])
@@ -371,17 +371,17 @@ def _cross_check(cfg: DaemonConfig) -> None:
                           f"{cfg.observability.metrics_host!r}")
 
 
-def _check_actuator(source: str, name: str) -> None:
-    """controller.name must be a semi-active controller: an active-only one (controller.base:
-    actuator 'active', e.g. active-lq) needs a force actuator that no damper of the truck is,
-    and the safety layer would replace its every non-passive force by the passive command."""
-    from controller.base import ACTIVE, registered_actuator
+def _check_offline_only(source: str, name: str) -> None:
+    """controller.name must be a controller the truck can run (controller.base.offline_only,
+    by name, nothing built): not an active-only one (e.g. active-lq: a force actuator that no
+    damper of the truck is; the safety layer would replace its every non-passive force by the
+    passive command), not a preview oracle (mpc-oracle: the true road ahead, which no sensor
+    measures)."""
+    from controller.base import registered_offline_only
 
-    if registered_actuator(name) == ACTIVE:
-        raise ConfigError(
-            f"{source}: controller.name: {name!r} is an active-only controller (an ideal force "
-            f"actuator, offline reference rows only: truck-hil evaluate); the daemon drives "
-            f"semi-active dampers, choose a semi-active controller")
+    reason = registered_offline_only(name)
+    if reason:
+        raise ConfigError(f"{source}: controller.name: {reason}")
 
 
 def _check_force_grid(source: str, force_max: float, dbc_path: str | None) -> None:
@@ -431,18 +431,9 @@ def load_config(path: str | Path | None, overrides: dict[str, dict[str, Any]] | 
     raw: dict[str, Any] = {}
     source = "<defaults>"
     if path is not None:
-        p = Path(path)
-        source = str(p)
-        try:
-            text = p.read_text()
-        except OSError as exc:
-            raise ConfigError(f"{p}: cannot read config ({exc.strerror})") from exc
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML ({exc})") from exc
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ConfigError(f"{p}: top level must be a mapping of sections")
+        source = str(Path(path))
+        loaded = read_yaml(path, ConfigError, "config", source=source,
+                           not_mapping="top level must be a mapping of sections")
         raw = dict(loaded or {})
     for sec, vals in (overrides or {}).items():
         merged = dict(raw.get(sec) or {})

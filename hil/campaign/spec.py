@@ -31,7 +31,7 @@ from itertools import product
 from pathlib import Path
 from typing import Any
 
-import yaml
+from plant.params.yaml_file import read_yaml
 
 PASSIVE = "passive"
 MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c")
@@ -457,10 +457,4 @@ def campaign_from_dict(raw: Any, name: str = "campaign", base: Path | None = Non
 def load_campaign(path: str | Path) -> Campaign:
     """Read and validate a spec file (SpecError on any problem, naming the key)."""
     p = Path(path)
-    try:
-        raw = yaml.safe_load(p.read_text())
-    except OSError as exc:
-        raise SpecError(f"{p}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{p}: not valid YAML ({exc})") from exc
-    return campaign_from_dict(raw, p.stem, p.parent)
+    return campaign_from_dict(read_yaml(p, SpecError), p.stem, p.parent)

@@ -32,8 +32,6 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, TextIO
 
-import yaml
-
 from hil.campaign.engine import project_version, run_campaign
 from hil.campaign.spec import (
     MPC_FAMILY,
@@ -48,6 +46,7 @@ from hil.campaign.spec import (
 )
 from hil.campaign.stats import FRONT, Interval, mean_ci95, paired_changes
 from hil.campaign.table import unflatten_metrics
+from plant.params.yaml_file import read_yaml
 
 TOP_KEYS = ("name", "seeds", "road", "quick", "families")
 ROAD_KEYS = ("road_class", "speed", "duration", "params")
@@ -290,13 +289,7 @@ def tradeoff_spec_from_dict(raw: Any, name: str = "tradeoff",
 def load_tradeoff_spec(path: str | Path) -> TradeoffSpec:
     """Read and validate a trade-off spec file (SpecError on any problem)."""
     p = Path(path)
-    try:
-        raw = yaml.safe_load(p.read_text())
-    except OSError as exc:
-        raise SpecError(f"{p}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{p}: not valid YAML ({exc})") from exc
-    return tradeoff_spec_from_dict(raw, p.stem, p.parent)
+    return tradeoff_spec_from_dict(read_yaml(p, SpecError), p.stem, p.parent)
 
 
 def thin(values: Sequence[float], k: int) -> tuple[float, ...]:

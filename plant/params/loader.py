@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
+from plant.params.yaml_file import read_yaml
 
 PARAMS_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PARAMS_DIR / "tractor_semitrailer.yaml"
@@ -324,12 +324,4 @@ def _check_damper_coverage(path: str, p: TruckParams) -> None:
 def load_params(path: str | Path | None = None) -> TruckParams:
     """Load a parameter YAML (default: the loaded tractor-semitrailer); raise ParamsError."""
     p = Path(path) if path is not None else DEFAULT_PARAMS
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ParamsError(f"{p}: cannot read parameter file ({exc.strerror})") from exc
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ParamsError(f"{p}: not valid YAML ({exc})") from exc
-    return params_from_dict(raw, str(p))
+    return params_from_dict(read_yaml(p, ParamsError, "parameter file"), str(p))

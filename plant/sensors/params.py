@@ -11,9 +11,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from plant.params.loader import PARAMS_DIR, ParamsError, _leaf
+from plant.params.yaml_file import read_yaml
 
 DEFAULT_SENSORS = PARAMS_DIR / "sensors.yaml"
 GROUPS: dict[str, str] = {  # group -> unit of the measured quantity
@@ -136,15 +135,7 @@ def sensors_from_dict(raw: Any, path: str = "<dict>") -> SensorParams:
 def load_sensors(path: str | Path | None = None) -> SensorParams:
     """Load a sensor parameter YAML (default plant/params/sensors.yaml); raise ParamsError."""
     p = Path(path) if path is not None else DEFAULT_SENSORS
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ParamsError(f"{p}: cannot read sensor file ({exc.strerror})") from exc
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ParamsError(f"{p}: not valid YAML ({exc})") from exc
-    return sensors_from_dict(raw, str(p))
+    return sensors_from_dict(read_yaml(p, ParamsError, "sensor file"), str(p))
 
 
 _check_fields()
