@@ -1137,8 +1137,8 @@ def _run_inprocess(cfg: SoakConfig, ctrl_channel: str, schedule, log_path: Path,
                    interval: float, say) -> tuple[int, dict[str, Any]]:
     """The host-only quick soak: everything in this process on the in-process virtual bus."""
     from dbc.bus import open_bus
-    from hil.commands.demo import DaemonThread
     from hil.faults import FaultInjector
+    from hil.rig import DaemonThread
 
     rep: dict[str, Any] = {"process_errors": []}
     overrides: dict[str, dict] = {}

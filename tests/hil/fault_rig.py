@@ -14,17 +14,17 @@ import can
 from dbc.bus import open_bus
 from hil.audit import audit_messages, force_tolerance
 from hil.candump import BusRecorder
-from hil.commands.demo import DaemonThread
 from hil.faults import Fault, FaultInjector
 from hil.offline import PLANT_DT
 from hil.plant_node import NodeConfig, PlantNode
+from hil.rig import DaemonThread
 from plant.params import load_params
 from plant.scenarios import build_scenario
 
 PARAMS = load_params()
 TOL = force_tolerance()
 _ch = itertools.count()
-# As hil.commands.demo.run_rig: simulated time runs faster than the wall clock, so the daemon's
+# As hil.rig.run_rig: simulated time runs faster than the wall clock, so the daemon's
 # arrival-interval checks are relaxed (its deadline stays a wall-clock one, <= Ts).
 # Lockstep: the plant sends no newer state before this one is answered or timed out, so the
 # daemon may answer a state however late it picks it up (no 4-bit sequence aliasing).

@@ -14,9 +14,9 @@ from controller.registry import CONTROLLERS, make_controller
 from dbc.logs import read_messages
 from hil.audit import audit_messages
 from hil.cli import main as cli_main
-from hil.commands.demo import run_rig
 from hil.metrics import compute_metrics
 from hil.offline import PLANT_DT, run_closed_loop
+from hil.rig import run_rig
 from hil.sched import fifo_permitted
 from plant.params import load_params
 from plant.scenarios import build_scenario
@@ -156,7 +156,7 @@ def test_demo_json_has_the_keys_and_a_readable_log(tmp_path, capsys):
     obj = json.loads(capsys.readouterr().out)
     # exit 0 iff the audit is clean apart from states the daemon counted as skipped (a stall
     # of the shared machine can break a real-time run)
-    from hil.commands.demo import demo_ok
+    from hil.rig import demo_ok
 
     assert obj["ok"] == demo_ok(obj["audit"], obj["daemon_skipped_unanswered"])
     assert obj["daemon_skipped_unanswered"] <= obj["daemon_skipped_states"]
@@ -202,7 +202,7 @@ def test_lockstep_over_a_kernel_vcan_equals_offline(vcan0):
 
 
 def test_demo_verdict_forgives_only_the_states_the_daemon_counted_as_skipped():
-    from hil.commands.demo import demo_ok
+    from hil.rig import demo_ok
 
     clean = {"ok": True, "violations": [], "unanswered_states": 0}
     gap = {"ok": False, "violations": ["3 state(s) without an answer"], "unanswered_states": 3}
