@@ -4,6 +4,8 @@ A controller may declare the actuator it is designed for as a class attribute ``
 ``"semi-active"`` (the default when absent: every passive and semi-active controller) or
 ``"active"`` (an ideal force actuator, plant.damper's ``dampers="active"``: offline reference
 rows only; the controller daemon refuses such controllers). ``actuator_of`` reads it.
+``offline_only`` is the daemon's whole rule for what it refuses to run (an active actuator, a
+preview oracle).
 """
 
 from __future__ import annotations
@@ -59,3 +61,45 @@ def registered_actuator(name: str) -> str:
     if hasattr(factory, "actuator"):
         return actuator_of(factory)
     return actuator(name) if name in BASELINES else SEMI_ACTIVE
+
+
+
+def _offline_reason(name: str, active: bool, oracle: bool) -> str:
+    if active:
+        return (f"{name!r} is an active-only controller (an ideal force actuator, offline "
+                f"reference rows only: truck-hil evaluate); the daemon drives semi-active "
+                f"dampers, choose a semi-active controller")
+    if oracle:
+        return (f"{name!r} reads the true road ahead (a preview oracle, the semi-active bound: "
+                f"offline reference rows only, truck-hil evaluate); no sensor on a truck "
+                f"measures it, choose mpc-preview (the preview sensor's RoadPreview frames) or "
+                f"mpc-preview-wheelbase")
+    return ""
+
+
+def _reads_oracle(controller: object) -> bool:
+    """A factory's ``preview_oracle`` or an instance's ``preview_sensor.oracle``."""
+    sensor = getattr(controller, "preview_sensor", None)
+    return bool(getattr(controller, "preview_oracle", False) or getattr(sensor, "oracle", False))
+
+
+def offline_only(controller: object, name: str | None = None) -> str:
+    """Why ``controller`` (an instance or class) runs only offline, '' if the truck can run it:
+    the one rule the daemon applies, at config load by name (:func:`registered_offline_only`)
+    and to what its solver built. Offline only: an active actuator (an ideal force source; no
+    damper of the truck is one), or a preview that reads the true road ahead (an oracle: no
+    sensor on a truck measures it). ``name``: for the reason (default the controller's)."""
+    name = name if name is not None else getattr(controller, "name", type(controller).__name__)
+    return _offline_reason(name, actuator_of(controller) == ACTIVE, _reads_oracle(controller))
+
+
+def registered_offline_only(name: str) -> str:
+    """:func:`offline_only` for registry controller ``name``, without building it: its declared
+    actuator (:func:`registered_actuator`) and its factory's ``preview_oracle`` ('' for a name
+    that is not registered: the registry refuses it)."""
+    from controller.registry import CONTROLLERS
+
+    factory = CONTROLLERS.get(name)
+    if factory is None:
+        return ""
+    return _offline_reason(name, registered_actuator(name) == ACTIVE, _reads_oracle(factory))

@@ -67,6 +67,7 @@ def _mpc_preview(kind: str) -> Factory:
         opts["preview"] = kind
         return make_mpc(params, opts, "ipm")
 
+    factory.preview_oracle = kind == "oracle"  # type: ignore[attr-defined]  # offline only
     return factory
 
 

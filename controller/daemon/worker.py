@@ -32,12 +32,21 @@ from typing import Any
 
 import numpy as np
 
+from plant.preview import RoadPreview
 from plant.state import N_STATES, Measurement
 
 _REQ = struct.Struct(f"<Bqqddd{N_STATES}d")  # kind, req_id, seq64, t, speed, budget, x
 _ANS = struct.Struct("<Bqqdddd" + "ddB")  # kind, req_id, seq64, u0..u3, solve_s, cpu_s, status
 REQUEST_BYTES, ANSWER_BYTES = _REQ.size, _ANS.size  # one record each way per cycle
-K_REQ, K_STOP, K_ANS, K_READY, K_FAIL = 1, 2, 3, 4, 5
+K_REQ, K_STOP, K_ANS, K_READY, K_FAIL, K_REQ_PREVIEW = 1, 2, 3, 4, 5, 6
+# A request with Measurement.preview (plant/preview.py RoadPreview): the _REQ record (kind
+# K_REQ_PREVIEW), then the profile's header and its heights, left track then right, padded
+# with 0 to PREVIEW_POINTS per track (dbc.preview.MAX_POINTS: the most the wire carries).
+PREVIEW_POINTS = 11
+_PV_HEAD = struct.Struct("<ddBB")  # t, ds, n, valid
+_PV_HEIGHTS = struct.Struct(f"<{2 * PREVIEW_POINTS}d")
+_PV_AT = _REQ.size + _PV_HEAD.size  # offset of the heights
+REQUEST_PREVIEW_BYTES = _PV_AT + _PV_HEIGHTS.size
 WORKER_GC_EVERY = 20  # answers between the solver process's young-generation collections
 OK, ERROR, SKIPPED = 0, 1, 2
 STATUS_NAMES = {OK: "ok", ERROR: "error", SKIPPED: "skipped"}
@@ -97,6 +106,68 @@ class Answer:
     cpu_s: float = float("nan")  # thread CPU s of the controller call
 
 
+class RequestEncoder:
+    """Packs one state (and its road preview, if any) into a buffer allocated once.
+
+    The wire hands every state the same heights array until a newer profile (controller/
+    daemon/wire.py), so the heights are packed only when that array changes (5 Hz); each
+    state re-packs the 24-byte header (the profile's date follows the state). A profile with
+    more than PREVIEW_POINTS points per track (none from the wire) goes without its preview,
+    counted in ``too_long``."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(REQUEST_PREVIEW_BYTES)
+        self._heights: Any = None  # the heights array packed into buf
+        self._pad = np.zeros((2, PREVIEW_POINTS))
+        self.too_long = 0
+
+    def encode(self, rid: int, seq64: int, meas: Measurement, budget: float) -> int:
+        """Pack the request; returns its length in bytes (REQUEST_BYTES without a preview)."""
+        pv = meas.preview
+        if pv is not None and pv.heights.shape[1] > PREVIEW_POINTS:
+            self.too_long += 1
+            pv = None
+        buf = self.buf
+        _REQ.pack_into(buf, 0, K_REQ if pv is None else K_REQ_PREVIEW, rid, seq64, meas.t,
+                       meas.speed, budget, *np.asarray(meas.x, dtype=float))
+        if pv is None:
+            return _REQ.size
+        h = pv.heights
+        n = h.shape[1]
+        if h is not self._heights:
+            pad = self._pad
+            pad[:, n:] = 0.0
+            pad[:, :n] = h
+            _PV_HEIGHTS.pack_into(buf, _PV_AT, *pad.ravel())
+            self._heights = h
+        _PV_HEAD.pack_into(buf, _REQ.size, pv.t, pv.ds, n, bool(pv.valid))
+        return REQUEST_PREVIEW_BYTES
+
+
+class RequestDecoder:
+    """The solver process's side of :class:`RequestEncoder`: the RoadPreview of a request
+    (None without one), bit for bit what was packed. The heights array is rebuilt only when
+    the packed heights change; it is shared, read-only, by the profiles until then."""
+
+    def __init__(self) -> None:
+        self._packed = b""
+        self._heights: np.ndarray | None = None
+
+    def preview(self, data: bytes) -> RoadPreview | None:
+        """The RoadPreview carried by request ``data`` (None for a plain K_REQ)."""
+        if data[0] != K_REQ_PREVIEW:
+            return None
+        t, ds, n, valid = _PV_HEAD.unpack_from(data, _REQ.size)
+        packed = memoryview(data)[_PV_AT:REQUEST_PREVIEW_BYTES]
+        h = self._heights
+        if h is None or h.shape[1] != n or packed != self._packed:
+            full = np.array(_PV_HEIGHTS.unpack_from(data, _PV_AT)).reshape(2, PREVIEW_POINTS)
+            h = self._heights = full[:, :n].copy()
+            h.setflags(write=False)
+            self._packed = bytes(packed)
+        return RoadPreview(t=t, ds=ds, heights=h, valid=bool(valid))
+
+
 def _stall(seconds: float, hold_gil: bool) -> None:
     if hold_gil:
         # PyDLL does not release the GIL: this is a C call that blocks the whole interpreter.
@@ -119,11 +190,11 @@ def build_controller(spec: WorkerSpec):
         from controller.registry import make_controller  # the controller engineer's registry
 
         ctrl = make_controller(spec.controller, params, design)
-    from controller.base import ACTIVE, actuator_of
+    from controller.base import offline_only
 
-    if actuator_of(ctrl) == ACTIVE:  # config load refuses the name; this catches a factory's
-        raise ValueError(f"controller {spec.controller!r} is active-only (an ideal force "
-                         f"actuator, offline only): the daemon drives semi-active dampers")
+    reason = offline_only(ctrl, spec.controller)  # config load refuses the name; this
+    if reason:  # catches a factory's
+        raise ValueError(f"controller {reason}")
     return ctrl
 
 
@@ -213,6 +284,7 @@ def _worker_main(conn, spec: WorkerSpec) -> None:  # pragma: no cover - runs in 
     t_last = -1e9
     fd = conn.fileno()
     answered = 0
+    decoder = RequestDecoder()
     while True:
         if spin > 0:
             # sleep until shortly before the next request is due, then poll without sleeping
@@ -232,11 +304,12 @@ def _worker_main(conn, spec: WorkerSpec) -> None:  # pragma: no cover - runs in 
             newer = conn.recv_bytes()
             if newer[0] == K_STOP:
                 return
-            _, rid, s64, *_ = _REQ.unpack(data)
+            _, rid, s64, *_ = _REQ.unpack_from(data)
             conn.send_bytes(_ANS.pack(K_ANS, rid, s64, *zero4, 0.0, 0.0, SKIPPED))
             data = newer
-        _, rid, s64, t, speed, budget, *xs = _REQ.unpack(data)
-        u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs)
+        _, rid, s64, t, speed, budget, *xs = _REQ.unpack_from(data)
+        u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs,
+                                       decoder.preview(data))
         conn.send_bytes(_ANS.pack(K_ANS, rid, s64, *u, dt, cpu, status))
         answered += 1
         if answered % WORKER_GC_EVERY == 0 and not _readable(fd, 0.0):
@@ -244,9 +317,10 @@ def _worker_main(conn, spec: WorkerSpec) -> None:  # pragma: no cover - runs in 
 
 
 def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float, speed: float,
-              budget: float, xs) -> tuple[tuple[float, ...], float, float, int]:
-    """One controller call with the test injections: (forces, wall s, thread CPU s, status).
-    Any exception becomes status ERROR with zero forces (the loop then falls back)."""
+              budget: float, xs, preview=None) -> tuple[tuple[float, ...], float, float, int]:
+    """One controller call with the test injections: (forces, wall s, thread CPU s, status);
+    ``preview``: the state's Measurement.preview. Any exception becomes status ERROR with zero
+    forces (the loop then falls back)."""
     t0, c0 = time.perf_counter(), time.thread_time()
     status = OK
     try:
@@ -257,7 +331,8 @@ def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float,
         elif s64 in inj.slow_seqs:
             _stall(inj.slow_s, inj.hold_gil)
         u = np.asarray(ctrl.command(Measurement(t=t, x=np.array(xs, dtype=float), speed=speed,
-                                                seq=s64 % 256)), dtype=float).reshape(4)
+                                                seq=s64 % 256, preview=preview)),
+                       dtype=float).reshape(4)
         if s64 in inj.nan_seqs:
             u = np.array([np.nan, 0.0, 0.0, 0.0])
         if s64 in inj.active_seqs:
@@ -300,6 +375,7 @@ class SolverWorker:
         self._discard: set[int] = set()
         self.controller_info: dict = {}  # the controller's design timing (controller_timing)
         self._dying: list = []  # killed processes not reaped yet (kill(wait=0))
+        self._encoder = RequestEncoder()  # (self-contained records: a restart needs no reset)
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, wait: float | None = 60.0) -> None:
@@ -412,8 +488,8 @@ class SolverWorker:
         assert self._conn is not None
         rid = self.next_id
         self.next_id += 1
-        self._conn.send_bytes(_REQ.pack(K_REQ, rid, seq64, meas.t, meas.speed, budget,
-                                        *np.asarray(meas.x, dtype=float)))
+        enc = self._encoder
+        self._conn.send_bytes(enc.buf, 0, enc.encode(rid, seq64, meas, budget))
         self.outstanding += 1
         self.oldest_sent[rid] = now
         return rid
@@ -590,9 +666,10 @@ class ThreadWorker:
                     return
                 req = self._req
                 assert req is not None
-                rid, s64, t, speed, budget, xs = req
+                rid, s64, t, speed, budget, xs, preview = req
                 self._req = None
-            u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs)
+            u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs,
+                                           preview)
             with self._cv:
                 if gen != self._gen:
                     return  # abandoned while it hung: nobody waits for this answer
@@ -654,7 +731,7 @@ class ThreadWorker:
         rid = self.next_id
         self.next_id += 1
         req = (rid, seq64, float(meas.t), float(meas.speed), budget,
-               np.array(meas.x, dtype=float))
+               np.array(meas.x, dtype=float), meas.preview)  # (a RoadPreview is immutable)
         with self._cv:
             if self._req is not None:  # not started yet: answered skipped, like the process
                 old = self._req
@@ -744,7 +821,7 @@ class InlineWorker(ThreadWorker):
         self.next_id += 1
         u, dt, cpu, status = solve_one(self._ctrl, self._budget_attr, self.spec.injection,
                                        seq64, float(meas.t), float(meas.speed), budget,
-                                       meas.x)
+                                       meas.x, meas.preview)
         self._answers.append((rid, seq64, u, dt, cpu, status))
         self.outstanding += 1
         self.oldest_sent[rid] = now

@@ -121,7 +121,7 @@ def active_factory(name, params, design):
 def test_daemon_worker_refuses_an_active_controller_from_a_factory():
     spec = WorkerSpec(controller="clipped-lq",
                       factory="tests.controller.test_active_lq:active_factory")
-    with pytest.raises(ValueError, match="'clipped-lq' is active-only"):
+    with pytest.raises(ValueError, match="'clipped-lq' is an active-only"):
         build_controller(spec)
     assert build_controller(WorkerSpec(controller="skyhook")).name == "skyhook"
 
