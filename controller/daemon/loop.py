@@ -126,6 +126,8 @@ class ControlLoop:
             velocity_max=pl.velocity_max, speed_max=pl.speed_max,
             consistency_tolerance=pl.consistency_tolerance, period=cfg.timing.period)
         self.stats = Stats(cfg.observability.ring_size)
+        # the wire's own road-preview counters (DbcWire.preview_counts), shared, not copied
+        self.stats.preview = getattr(wire, "preview_counts", self.stats.preview)
         self.sd = Notifier(None if cfg.observability.systemd_notify else "")
         try:
             self.pinger = WatchdogPinger(self.sd)

@@ -122,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.daemon.logs import JsonLog
 
     log = JsonLog(cfg.observability.log_level)
+    wire.preview_log = log.emit  # ignored road preview frames: warnings in the JSON log
     try:
         return _run(cfg, params, wire, log)
     finally:

@@ -135,6 +135,9 @@ class Stats:
     demands_saturated: int = 0  # demands moved onto the region (safety.saturate_demand)
     worker_restarts: int = 0
     mode: int = 0
+    # road preview (DbcWire.preview_counts): profiles, invalid, partial, bad_frame, bad_header,
+    # internal_error, stale
+    preview: Counter = field(default_factory=Counter)
     latency: Histogram = field(default_factory=Histogram)
     solve: Histogram = field(default_factory=Histogram)
     roundtrip: Histogram = field(default_factory=Histogram)
@@ -174,6 +177,7 @@ class Stats:
             "late_answers_discarded": self.late_answers,
             "demands_saturated": self.demands_saturated,
             "worker_restarts": self.worker_restarts,
+            "preview": dict(self.preview),
             "latency": percentiles(self.r_latency.values()),
             "period": percentiles(self.r_period.values()),
             "solve": percentiles(self.r_solve.values()),
@@ -211,6 +215,7 @@ def format_summary(s: dict) -> str:
            f"{s['unknown_frames']}, own-id frames {s['own_id_frames']}, tx blocked "
            f"{s['tx_blocked']}, late answers discarded {s['late_answers_discarded']}, "
            f"worker restarts {s['worker_restarts']}",
+           *preview_line(s.get("preview") or {}),
            line("latency", s["latency"]), line("period", s["period"]),
            line("solve", s["solve"]), line("roundtrip", s["roundtrip"])]
     worst = s.get("worst") or {}
@@ -219,6 +224,18 @@ def format_summary(s: dict) -> str:
         out.append(f"  worst: pick-up {p['ms']:.1f} ms (state {p['seq64']}), command gap "
                    f"{g['ms']:.1f} ms (state {g['seq64']}); --summary-json: worst")
     return "\n".join(out)
+
+
+PREVIEW_IGNORED = ("bad_frame", "partial", "bad_header", "internal_error")  # wire.py kinds
+
+
+def preview_line(p: dict) -> list[str]:
+    """The summary's road preview line ([] when no preview frame ever arrived)."""
+    if not any(p.values()):
+        return []
+    ignored = ", ".join(f"{k}={p.get(k, 0)}" for k in PREVIEW_IGNORED)
+    return [f"  road preview: {p.get('profiles', 0)} profiles ({p.get('invalid', 0)} invalid), "
+            f"{p.get('stale', 0)} dropped stale, ignored: {ignored}"]
 
 
 class StatsCollector:
@@ -267,6 +284,7 @@ class StatsCollector:
             fam = CounterMetricFamily(name, doc)
             fam.add_metric([], value)
             yield fam
+        yield from self._preview(CounterMetricFamily)
         g = GaugeMetricFamily("truckhil_mode", "Daemon mode (0 INIT, 1 ACTIVE, 2 DEGRADED, "
                               "3 FAILSAFE, 4 FAULT)")
         g.add_metric([], s.mode)
@@ -285,6 +303,25 @@ class StatsCollector:
             fam = HistogramMetricFamily(name, doc)
             fam.add_metric([], buckets=buckets, sum_value=h.sum)
             yield fam
+
+
+    def _preview(self, family):
+        """The road preview counters (DbcWire.preview_counts)."""
+        p = self.stats.preview
+        for name, doc, key in (
+                ("truckhil_preview_profiles", "Complete road preview profiles received",
+                 "profiles"),
+                ("truckhil_preview_invalid", "Road preview profiles received marked invalid",
+                 "invalid"),
+                ("truckhil_preview_stale", "Road preview profiles dropped for age", "stale")):
+            fam = family(name, doc)
+            fam.add_metric([], p.get(key, 0))
+            yield fam
+        fam = family("truckhil_preview_ignored", "Road preview frames or profiles ignored",
+                     labels=["kind"])
+        for k in PREVIEW_IGNORED:
+            fam.add_metric([k], p.get(k, 0))
+        yield fam
 
 
 def start_http(stats: Stats, host: str, port: int):
