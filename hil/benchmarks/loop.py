@@ -65,14 +65,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="on: also the machine's floor on the same source and bus, a bare echo "
                         "without and with a solver-process round trip (hil/benchmarks/"
                         "wakeup_floor.py), and each case's latency against it (default on)")
+    p.add_argument("--preview", choices=("off", "on", "both"), default="off",
+                   help="on: the source also sends a road preview profile (RoadPreview1..4, "
+                        "11 points per track) after every 40th state, 5 Hz as the plant node "
+                        "does (default off)")
     p.add_argument("--pin", choices=("off", "on", "both"), default="off",
                    help="on: the loop and its solver on the last CPU (realtime.cpu_affinity, "
                         "worker_cpu_affinity), the state source on the first (default off)")
 
 
-def _states(n: int, codec) -> list[list[can.Message]]:
+PREVIEW_EVERY = 40  # states between road preview profiles (200 ms, the DBC's cycle)
+
+
+def _states(n: int, codec, preview: bool = False) -> list[list[can.Message]]:
+    """The n states' frames; ``preview``: a profile's four frames after every PREVIEW_EVERY-th
+    state (its heights change from profile to profile, age 55 ms)."""
     from dbc.codec import TruckStateFrame
+    from dbc.preview import PreviewCodec
+    from plant.preview import RoadPreview
     from plant.state import DEFL, DEFL_RATE
+
+    pc = PreviewCodec(codec) if preview else None
 
     w = 2 * np.pi * np.array([1.3, 1.7, 2.9, 3.1])
     ph = np.array([0.0, 1.0, 2.0, 3.0])
@@ -83,6 +96,10 @@ def _states(n: int, codec) -> list[list[can.Message]]:
         x[DEFL] = 0.03 * np.sin(w * t + ph)
         x[DEFL_RATE] = 0.03 * w * np.cos(w * t + ph)
         out.append(codec.encode_state(TruckStateFrame(seq=k, x=x, speed=20.0)))
+        if pc is not None and k % PREVIEW_EVERY == 0:
+            i = k // PREVIEW_EVERY
+            h = 0.02 * np.sin(0.7 * np.arange(11)[None, :] + np.array([[0.0], [0.4]]) + i)
+            out[-1] += pc.encode(RoadPreview(t=0.0, ds=1.0, heights=np.round(h, 3)), i, 0.055)
     return out
 
 
@@ -148,7 +165,8 @@ def pin_cpus() -> tuple[int, int] | None:
 
 
 def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, times,
-                    ready, go, cpu: int | None = None) -> None:  # pragma: no cover - child
+                    ready, go, cpu: int | None = None,
+                    preview: bool = False) -> None:  # pragma: no cover - child
     """The state source in its own process: n states at 5 ms (absolute schedule from when
     ``go`` is set); times[3k..3k+2] = scheduled, first frame sent, last frame sent
     (CLOCK_MONOTONIC, the same in every process). ``cpu``: pin it there."""
@@ -158,7 +176,7 @@ def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, time
         os.sched_setaffinity(0, {cpu})
     if fifo_priority:
         try_sched_fifo(fifo_priority)
-    frames = _states(n, Codec())
+    frames = _states(n, Codec(), preview)
     bus = SocketPairBus(sock)
     ready.set()
     go.wait(60)
@@ -188,7 +206,7 @@ class _Source:
 
     def __init__(self, source: str, n: int, fifo: bool, priority: int,
                  cpus: tuple[int, int] | None, interface: str, channel: str,
-                 backend: str) -> None:
+                 backend: str, preview: bool = False) -> None:
         from dbc.bus import open_bus
         from dbc.codec import Codec
 
@@ -204,12 +222,12 @@ class _Source:
             ready, self._go = ctx.Event(), ctx.Event()
             self.proc = ctx.Process(target=_source_process, daemon=True, args=(
                 b, n, min(priority + 1, 99) if fifo else None, self._times, ready, self._go,
-                None if cpus is None else cpus[0]))
+                None if cpus is None else cpus[0], preview))
             self.proc.start()
             b.close()
             ready.wait(60)
         else:
-            self.frames = _states(n, Codec())
+            self.frames = _states(n, Codec(), preview)
             self.bus = open_bus(interface, channel, backend=backend)
             self._src = open_bus(interface, channel, backend=backend)
         self.sched = np.full(n, np.nan)
@@ -280,7 +298,7 @@ def _pct(x) -> dict:
 def run_case(controller: str, fifo: bool, seconds: float, priority: int, interface: str,
              channel: str | None, speculative: bool = True, executor: str = "process",
              source: str = "thread", busy_poll: float = 0.0, backend: str = "raw",
-             pin: bool = False) -> dict:
+             pin: bool = False, preview: bool = False) -> dict:
     """One case. ``source`` thread: the state source is a thread of this process on
     ``interface`` (virtual: shares the daemon's GIL); process: its own process, connected
     to the daemon by a socket pair (SocketPairBus). ``backend``: socketcan back end of both
@@ -308,7 +326,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     })
     n = int(round(seconds / 0.005))
     log = JsonLog("error")
-    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend)
+    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend, preview)
     worker = make_worker(cfg, worker_spec(cfg))
     worker.start(wait=cfg.timing.worker_start_timeout)
     loop = ControlLoop(cfg, src.bus, DbcWire(), worker, load_params(), log)
@@ -343,7 +361,8 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     fb = np.array([r[1] - r[4] for r in recs if r[-1] == "deadline"])
     return {
         "controller": controller, "sched_fifo_requested": fifo, "speculative": speculative,
-        "executor": summary.get("executor", executor), "source": source,
+        "executor": summary.get("executor", executor), "source": source, "preview": preview,
+        "preview_counts": summary.get("preview", {}),
         **_transport(source, interface, backend, cpus), "busy_poll_ms": busy_poll * 1e3,
         "affinity": summary.get("affinity"),
         "sched_fifo": bool(summary.get("sched_fifo")), "cycles": len(recs), "states_sent": n,
@@ -433,6 +452,8 @@ def run(args: argparse.Namespace) -> dict:
     backends = (("raw", "python-can") if be_arg == "both" else (be_arg,)) \
         if args.interface == "socketcan" else ("python-can",)
     floor = getattr(args, "floor", "on") == "on"
+    previews = {"both": (False, True), "on": (True,), "off": (False,)}[
+        getattr(args, "preview", "off")]
     cases = []
     for fifo in fifos:
         if floor:  # the machine's floor first, for every source / pinning / back end of the block
@@ -450,16 +471,17 @@ def run(args: argparse.Namespace) -> dict:
                         continue
                     for srck in sources:
                         for bp, pn in itertools.product(polls, pins):
-                            for be in (backends if srck == "thread" else backends[:1]):
+                            for be, pv in itertools.product(
+                                    backends if srck == "thread" else backends[:1], previews):
                                 cases.append(run_case(name, fifo, args.seconds, args.priority,
                                                       args.interface, args.channel, spec, ex,
-                                                      srck, bp, be, pn))
+                                                      srck, bp, be, pn, pv))
     report = {"seconds": args.seconds, "interface": args.interface, "cases": cases,
               "machine": f"{os.cpu_count()} CPUs, {os.uname().sysname} {os.uname().release}",
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     def key(c):
         return (c["sched_fifo_requested"], c["speculative"], c["source"], c["busy_poll_ms"],
-                c["backend"], bool(c.get("pinned")))
+                c["backend"], bool(c.get("pinned")), c.get("preview", False))
 
     def floor_key(c, pipe):
         return (c["sched_fifo_requested"], c["source"], c["backend"], bool(c.get("pinned")),
@@ -498,7 +520,9 @@ def format_report(r: dict) -> str:
                      f"source {c.get('source', 'thread')}, busy poll "
                      f"{c.get('busy_poll_ms', 0):g} ms, bus back end {c.get('backend', '?')}"
                      + (f", pinned: source CPU {c['pinned']['source_cpu']}, daemon CPU "
-                        f"{c['pinned']['daemon_cpu']}" if c.get("pinned") else ""))
+                        f"{c['pinned']['daemon_cpu']}" if c.get("pinned") else "")
+                     + (f", road preview 5 Hz ({c['preview_counts'].get('profiles', 0)} "
+                        "profiles)" if c.get("preview") else ""))
         for what in ("latency", "latency_from_source", "latency_solved", "receive",
                      "source_burst", "pickup",
                      "pickup_read", "decode", "cycle", "cycle_pre", "roundtrip", "cycle_post",

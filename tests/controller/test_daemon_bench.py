@@ -81,3 +81,16 @@ def test_bench_loop_pin_puts_the_loop_and_the_source_on_cpus_of_their_own():
     (case,) = bench.run(args)["cases"]
     assert case["pinned"] and case["cycles"] >= 40
     assert os.sched_getaffinity(0) == before
+
+
+def test_bench_loop_preview_both_runs_each_case_with_and_without_profiles():
+    args = argparse.Namespace(seconds=0.5, controllers="passive", fifo="off", priority=50,
+                              floor="off", interface="virtual", channel=None, speculative="on",
+                              preview="both")
+    report = bench.run(args)
+    off, on = report["cases"]
+    assert (off["preview"], on["preview"]) == (False, True)
+    # 100 states, a profile after states 0, 40, 80: every one decoded by the daemon's wire
+    assert on["preview_counts"].get("profiles") == 3 and not off["preview_counts"]
+    assert "latency_p99_vs_passive" not in on  # its own passive baseline is itself
+    assert "road preview 5 Hz (3 profiles)" in bench.format_report(report)
