@@ -37,7 +37,7 @@ from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperMode
 from dbc.logs import read_messages
 from hil.audit import audit_log, audit_messages, force_tolerance
-from hil.soak import _wait_for_frame, rig_env
+from hil.soak import rig_env, wait_for_frame
 from hil.stall_canary import CanaryReport, StallCanary
 from tests.conftest import require_vcan
 
@@ -92,7 +92,7 @@ class Rig:
                                "--log-level", "warning", "--config", str(cfg_file),
                                "--summary-json", str(self.tmp / f"{name}.json")],
                         name, stdout=subprocess.DEVNULL)
-        assert _wait_for_frame("socketcan", ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
+        assert wait_for_frame("socketcan", ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
             f"daemon did not come up: {(self.tmp / f'{name}.err').read_text()[-3000:]}"
         self.daemon = p
         return p
@@ -116,7 +116,7 @@ class Rig:
                                str(sched), "--stats-json", str(self.tmp / "faults.json"),
                                "--rt-priority", "55"],
                         "faults", stdout=subprocess.DEVNULL)
-        assert _wait_for_frame("socketcan", self.ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
+        assert wait_for_frame("socketcan", self.ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
             f"proxy not forwarding: {(self.tmp / 'faults.err').read_text()[-3000:]}"
         return p
 
@@ -138,7 +138,7 @@ class Rig:
 
     def wait_first_state(self, p) -> None:
         """The plant process takes seconds to start in UML: time from its first state."""
-        assert _wait_for_frame("socketcan", self.ch, dbm.ID_STATE_AXLE, 120.0, p), \
+        assert wait_for_frame("socketcan", self.ch, dbm.ID_STATE_AXLE, 120.0, p), \
             f"plant sent no state: {(self.tmp / 'plant.err').read_text()[-3000:]}"
 
     def until_stopped(self):
@@ -239,7 +239,7 @@ def daemon_mode_events(err_file: Path) -> list[dict]:
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
-    """The test's daemon config over the rig's base (as the soak's, hil/soak.py): states are
+    """The test's daemon config over the rig's base (as the soak's, hil/soak/runner.py): states are
     answered up to 45 ms old (with the passive deadline-miss fallback when late) instead of
     skipped from the 4 ms deadline on, so the UML scheduler's stalls do not leave cycles
     unanswered; kernel receive filters unless the test counts foreign frames."""

@@ -1,0 +1,191 @@
+"""Judging a soak: the report's derived sections (unanswered cycles by cause, stalls, the
+alias check, the CPU budget) and ``verdict`` (report dict -> ok and problems)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hil.soak.config import MAX_SLIP_FRACTION
+
+
+def solver_ready(rep: dict[str, Any]) -> dict[str, float]:
+    """Memory series of the solver processes the soak's kills started (``daemon.solver.2``
+    for the first kill's restart, ...) -> t_s when MPC answered again (the kill's t_s +
+    ``resumed_after_s``): a fresh solver builds its controller for seconds (in UML 1.6-1.9 s
+    forked from the forkserver, 3.9-21.9 s spawned), which is start-up, not growth. Only when
+    every restart was a kill's."""
+    kills = [k for k in (rep.get("solver_kills") or {}).get("at", []) if k["pid"] is not None]
+    if not kills or int((rep.get("daemon") or {}).get("worker_restarts") or 0) != len(kills):
+        return {}
+    return {f"daemon.solver.{i + 2}": k["t_s"] + k["resumed_after_s"]
+            for i, k in enumerate(kills) if k.get("resumed_after_s") is not None}
+
+
+def cpu_budget(window: dict[str, dict[str, float]], plant: dict[str, Any],
+               period: float = 0.005) -> dict[str, Any]:
+    """CPU each rig process used per control cycle (ms) over the run, and the sum as a fraction
+    of one CPU (inside User-Mode Linux the whole rig shares its single CPU)."""
+    per = {name: {"ms_per_cycle": round(w["cpu_fraction"] * period * 1e3, 4),
+                  "cpu_fraction": w["cpu_fraction"], "cpu_s": w["cpu_s"]}
+           for name, w in sorted(window.items())}
+    total = sum(w["cpu_fraction"] for w in window.values())
+    return {"processes": per, "total_fraction": round(total, 4),
+            "total_ms_per_cycle": round(total * period * 1e3, 4),
+            "plant_cpu_s_own": plant.get("cpu_s"),
+            "note": "utime+stime from /proc/PID/stat between the first and the last memory "
+                    "sample (plant real-time start to end), one CPU = 1.0"}
+
+
+def unanswered_causes(audit: dict[str, Any], daemon: dict[str, Any]) -> dict[str, Any]:
+    """The log audit's cycles without a command, split by what the daemon says of them (its
+    exit summary): skipped as stale and left unanswered (``daemon_skipped_stale``: picked up
+    older than timing.max_state_age, or a newer state already read, and too old to answer
+    within the alias window; ``daemon_skipped_answered`` counts the skipped states that did
+    get a passive fallback, and ``daemon_skipped_superseded`` / ``_too_old`` split all skipped
+    states), not answered for bad input, and the rest (the daemon never saw the state, or
+    its answer was lost, unmatched or ambiguous on the bus). Each of them is a cycle without
+    a command; this says why, it forgives none."""
+    total = int(audit["unanswered_states"])
+    if not daemon or daemon.get("unanswered_states") is None:
+        return {"total": total}
+    skipped = int(daemon.get("stale_skipped") or 0)
+    superseded = int(daemon.get("stale_superseded") or 0)
+    answered = int(daemon.get("stale_answered") or 0)
+    unans = int(daemon["unanswered_states"])
+    return {"total": total, "daemon_skipped_stale": skipped - answered,
+            "daemon_skipped_answered": answered,
+            "daemon_skipped_superseded": superseded,
+            "daemon_skipped_too_old": skipped - superseded,
+            "daemon_stale_age_max_ms": daemon.get("stale_age_max_ms"),
+            "daemon_not_answered_other": unans - (skipped - answered),
+            "not_accounted_by_daemon": total - unans,
+            "daemon_states": daemon.get("states")}
+
+
+def unanswered_stalls(audit: dict[str, Any], daemon: dict[str, Any],
+                      first_wall: float | None, window: float = 0.5) -> list[dict[str, Any]]:
+    """Each listed run of unanswered states (the log audit's ``unanswered_at``) with what
+    stopped: ``machine`` when the plant's own state stream was silent for at least half of
+    the command silence around it (the whole guest or host stopped), else ``controller``
+    (the daemon was silent while the plant ran). Beside it the daemon's own worst pick-up
+    delay and command gap (its summary's ``worst``, wall clock) within ``window`` s of the
+    run: a long pick-up delay says the daemon's loop did not get to the state (not
+    scheduled, or blocked before reading); none says it was not among the daemon's 10
+    worst. The bus times are wall clock (kernel receive stamps), as the daemon's."""
+    worst = (daemon or {}).get("worst") or {}
+
+    def near(kind: str, t: float) -> float | None:
+        ms = [e["ms"] for e in worst.get(kind, []) if abs(e["wall"] - t) <= window]
+        return max(ms) if ms else None
+
+    out = []
+    for u in audit.get("unanswered_at") or []:
+        t = (first_wall or 0.0) + u["t_s"]
+        machine = u["max_state_gap_ms"] >= 0.5 * u["max_command_gap_ms"]
+        out.append({**u, "stopped": "machine" if machine else "controller",
+                    "daemon_worst_pickup_ms": near("pickup", t),
+                    "daemon_worst_period_ms": near("period", t)})
+    return out
+
+
+def alias_check(daemon: dict[str, Any], period: float = 0.005) -> dict[str, Any]:
+    """The log audit attributes an answer to the newest state of its 4-bit sequence, relying
+    on the daemon never sending one 14 periods or more after its state arrived. The daemon
+    enforces that with an age check right before each send (no answer 13 periods old or more
+    is sent): ``answer_age_max_ms`` in its summary, the oldest answer at that check, is the
+    basis. ``daemon_latency_max_ms`` (arrival to the return of the send, its own clock) is
+    reported beside it: a stall inside or after the send call inflates it without the frame
+    being late on the bus (the bus latency is the audit's). An answer that did alias would
+    also show in the audit as ambiguous, out of order or duplicated (the verdict checks
+    those). Daemons without the key: the latency maximum is the basis."""
+    d = daemon or {}
+    mx = (d.get("latency") or {}).get("max_ms")
+    age = d.get("answer_age_max_ms")
+    basis = "answer_age_max_ms" if age is not None else "daemon_latency_max_ms"
+    value = age if age is not None else mx
+    limit = 14 * period * 1e3
+    return {"daemon_latency_max_ms": mx, "answer_age_max_ms": age, "basis": basis,
+            "limit_ms": limit, "ok": None if value is None else bool(value < limit)}
+
+
+def allowed_unanswered(inj: dict[str, Any] | None) -> int:
+    """Cycles the injector broke on purpose: frames it dropped, delayed, reordered or flipped
+    (each breaks at most one state or one answer)."""
+    if not inj:
+        return 0
+    return int(sum(f["applied"] for f in inj.get("faults", [])
+                   if f["kind"] in ("drop", "delay", "reorder", "bitflip")))
+
+
+def verdict(rep: dict[str, Any]) -> dict[str, Any]:
+    a = rep["audit"]
+    plant = (rep.get("plant") or {}).get("audit") or {}
+    allow = allowed_unanswered(rep.get("injector"))
+    problems = []
+    if a["non_passive"]:
+        problems.append(f"{a['non_passive']} non-passive command(s) on the bus")
+    if plant.get("non_passive_applied"):
+        problems.append(f"{plant['non_passive_applied']} non-passive command(s) applied by the "
+                        "damper ECU")
+    if a["unanswered_states"] > allow:
+        c = rep.get("unanswered_by_cause") or {}
+        why = ""
+        if "daemon_skipped_stale" in c:
+            why = (f": {c['daemon_skipped_stale']} skipped by the daemon as stale "
+                   f"and left unanswered ({c['daemon_skipped_superseded']} skipped as "
+                   f"superseded, {c.get('daemon_skipped_answered', 0)} answered with a "
+                   "passive fallback), "
+                   f"{c['daemon_not_answered_other']} not answered for bad input, "
+                   f"{c['not_accounted_by_daemon']} not accounted for by the daemon")
+        problems.append(f"{a['unanswered_states']} cycle(s) without a command"
+                        + (f" (more than the {allow} the injector broke)" if allow else "")
+                        + why)
+    if not rep.get("injector") and (a["unmatched_commands"] or a["duplicates"]):
+        problems.append(f"{a['unmatched_commands']} unmatched and {a['duplicates']} duplicated "
+                        "command(s)")
+    skipped = (rep.get("plant") or {}).get("states_skipped_late", 0)
+    if skipped:
+        problems.append(f"{skipped} cycle(s) without a state: the plant node was more than "
+                        f"{((rep.get('plant') or {}).get('skip_after_s') or 0) * 1e3:.1f} ms late "
+                        "(the machine could not keep real time)")
+    pl = rep.get("plant") or {}
+    slip, dur = float(pl.get("clock_slip_s") or 0.0), float(rep.get("duration_s") or 0.0)
+    max_slip = float((rep.get("config") or {}).get("max_slip_fraction", MAX_SLIP_FRACTION))
+    if dur and slip > max_slip * dur:
+        problems.append(f"the plant's clock slipped {slip:.2f} s in {pl.get('clock_slips')} "
+                        f"stall(s), more than {100 * max_slip:g} % of the run (the machine "
+                        "could not keep real time)")
+    if a.get("ambiguous_commands"):
+        problems.append(f"{a['ambiguous_commands']} answer(s) whose state the 4-bit sequence "
+                        "cannot tell (an alias or a burst)")
+    if a.get("out_of_order_commands"):
+        problems.append(f"{a['out_of_order_commands']} answer(s) to an older state than the "
+                        "answer before")
+    al = rep.get("alias_check") or {}
+    if al.get("ok") is False:
+        value = al.get(al.get("basis") or "daemon_latency_max_ms")
+        problems.append(f"the daemon sent an answer {value:.1f} ms after "
+                        f"its state arrived (>= {al['limit_ms']:g} ms: it could carry a newer "
+                        "state's 4-bit sequence)")
+    if rep.get("recorder_dropped"):
+        problems.append(f"the recorder lost {rep['recorder_dropped']} frame(s) (its receive "
+                        "queue was full: it was not scheduled for seconds): the log and its "
+                        "audit are incomplete")
+    kills = rep.get("solver_kills")
+    if kills:
+        restarts = int((rep.get("daemon") or {}).get("worker_restarts") or 0)
+        if restarts < kills["kills"]:
+            problems.append(f"the daemon restarted its solver {restarts} time(s) after "
+                            f"{kills['kills']} kill(s)")
+        if kills["no_solver_running"]:
+            problems.append(f"{kills['no_solver_running']} time(s) no solver process was "
+                            f"running {kills['every_s']:g} s after the previous kill (its "
+                            "restart had not finished)")
+        stuck = [k for k in kills["at"] if k["pid"] is not None and "resumed_after_s" in k
+                 and k["resumed_after_s"] is None]
+        if stuck:
+            problems.append(f"MPC did not resume after {len(stuck)} solver kill(s) (no ACTIVE "
+                            f"command within {kills['every_s']:g} s)")
+    problems += rep["memory"]["over_limit"]
+    problems += rep.get("process_errors", [])
+    return {"ok": not problems, "problems": problems, "unanswered_allowed": allow}
