@@ -10,8 +10,8 @@ each entry also has ``change_pct_ci95`` and ``seeds``; the tables then print ``m
 ±half-width``. ``truck-hil evaluate`` adds ``headroom_share_pct`` to every entry (over seeds
 also ``headroom_share_pct_ci95``): the entry's share of the physical headroom, its az_w gain
 over the active bound's (``ACTIVE_BOUND``, the ideal active actuator; ``headroom_share``),
-None where the bound did not run on that load case. Plots follow Appendix A: spectra of the weighted cab
-accelerations, cab pitch/roll and tyre forces (A.1-A.3, random road) and time segments
+None where the bound did not run on that load case. Plots follow Appendix A: spectra of the
+weighted cab accelerations, cab pitch/roll and tyre forces (A.1-A.3, random road) and time segments
 (A.4-A.18) of every load case, each controller overlaid on the passive truck.
 """
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -27,6 +28,10 @@ from controller.mpc.prediction import RoadEstimator
 from plant.damper_region import PassivityRegion
 from plant.params import TruckParams, load_params
 from plant.state import Measurement
+
+if TYPE_CHECKING:
+    from controller.mpc.road_map import LookAheadPreview, WheelbasePreview
+    from plant.preview import PreviewParams
 
 
 @dataclass
@@ -77,8 +82,9 @@ class MpcController:
         self.time_budget_s = time_budget_s
         self.keep_history = keep_history
         self.b_pass = self.model.b_pass
-        self.preview = None  # an object with road_forces(meas, formulation) -> R, reset()
-        self.preview_sensor = None  # plant.preview.PreviewParams this controller expects
+        # road source with road_forces(meas, formulation) -> R and reset() (road_map.py)
+        self.preview: LookAheadPreview | WheelbasePreview | None = None
+        self.preview_sensor: PreviewParams | None = None  # the sensor this controller expects
         self.stats = MpcStats()
         self._u_prev = np.zeros(4)
         self._z = np.zeros(self.formulation.n_internal)  # lag / ISO filter states (model)

@@ -233,7 +233,9 @@ class ReferenceFormulation(MpcFormulation):
         self.__dict__.update(f.__dict__)
 
     def qp(self, x: np.ndarray, u_prev_n: np.ndarray, v_meas: np.ndarray | None = None,
-           z: np.ndarray | None = None) -> QpData:
+           z: np.ndarray | None = None, road: np.ndarray | None = None) -> QpData:
+        if road is not None or self.n_preview:
+            raise ValueError("the reference QP build has no road preview (MpcSettings.preview_s)")
         return reference_qp(self, x, u_prev_n, v_meas, z)
 
 

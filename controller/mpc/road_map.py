@@ -67,10 +67,14 @@ class RoadMap:
             hist.popleft()
 
     def s_at(self, t: float) -> float | None:
-        """Odometer at an earlier time t (linear between the kept samples; None if older)."""
+        """Odometer at an earlier time t: linear between the kept samples, extrapolated at the
+        current speed up to ``history_s`` before the oldest one (a profile dated before the
+        controller's first state); None if older still."""
         hist = self._hist
-        if not hist or t < hist[0][0] - 1e-9:
+        if not hist or t < hist[0][0] - self.history_s:
             return None
+        if t < hist[0][0]:
+            return hist[0][1] - self.v * (hist[0][0] - t)
         if t >= hist[-1][0]:
             return hist[-1][1] + self.v * (t - hist[-1][0])
         ts = np.fromiter((h[0] for h in hist), float, len(hist))
@@ -159,21 +163,24 @@ class LookAheadPreview(_MapPreview):
 
     def __init__(self, ctrl: Any, map_: RoadMap | None = None) -> None:
         super().__init__(ctrl, map_)
-        self._last_t: float | None = None
+        self._last: np.ndarray | None = None  # heights of the last profile written
         self.profiles = 0  # profiles written since reset
         self.too_old = 0  # profiles older than the odometer history (not written)
 
     def reset(self) -> None:
         super().reset()
-        self._last_t = None
+        self._last = None
         self.profiles = self.too_old = 0
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
         m = self.map
         m.advance(float(meas.t), float(meas.speed))
         pv = getattr(meas, "preview", None)
-        if pv is not None and pv.valid and pv.t != self._last_t:
-            self._last_t = pv.t
+        # a profile is new when its heights are (the daemon's wire re-dates the same profile
+        # at every state: its t moves in the last bits, docs/preview.md)
+        if pv is not None and pv.valid and not (
+                self._last is not None and np.array_equal(pv.heights, self._last)):
+            self._last = pv.heights
             s0 = m.s_at(pv.t)
             if s0 is None:
                 self.too_old += 1

@@ -1,7 +1,7 @@
 """``truck-hil evaluate``: the five load cases of thesis Section 4.1, tables like Tables 4.1-4.2.
 
-    truck-hil evaluate [--controller NAME[,NAME...]|all] [--params FILE] [--design-params FILE] [--json]
-        [--plots DIR] [--scenarios random-road bump-single ...]
+    truck-hil evaluate [--controller NAME[,NAME...]|all] [--params FILE] [--design-params FILE]
+        [--json] [--plots DIR] [--scenarios random-road bump-single ...]
         [--seeds 0-9 [--workers N | --scheduler tcp://HOST:8786] [--out DIR]]
 
 Every load case runs the passive reference truck plus the chosen controller(s) ('all' = every

@@ -115,7 +115,7 @@ def test_passivity_groups_constrain_what_the_setting_names(mode):
 def test_force_rows_initial_point_is_strictly_feasible():
     f = MpcFormulation(build_design_model(PARAMS), REGION, MpcSettings(passivity_on="force"))
     rng = np.random.default_rng(11)
-    for i in range(40):
+    for _ in range(40):
         x = rng.normal(size=22) * np.r_[[0.02] * 11, [0.3] * 11]
         z = np.zeros(f.n_internal)
         z[:4] = rng.normal(size=4) * 0.2  # a lagged force already under way

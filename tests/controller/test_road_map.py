@@ -11,7 +11,7 @@ from controller.mpc.road_map import RoadMap, _hold_fill
 from controller.registry import make_controller
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.params import load_params
-from plant.preview import ORACLE_PREVIEW, PreviewSensor, load_preview
+from plant.preview import ORACLE_PREVIEW, PreviewSensor, RoadPreview, load_preview
 from plant.scenarios import build_scenario
 from plant.state import Measurement
 
@@ -35,7 +35,20 @@ def test_odometer_integrates_speed_and_looks_back():
         m.advance(0.01 * i, 10.0 + 10.0 * i)  # speed ramps 10 -> 110 m/s over 0.1 s
     assert m.s == pytest.approx(6.0)  # mean 60 m/s over 0.1 s
     assert m.s_at(0.05) == pytest.approx(10 * 0.05 + 0.5 * 1000 * 0.05**2)
+    assert m.s_at(-0.5) == pytest.approx(-0.5 * 110.0)  # before the first state: extrapolated
     assert m.s_at(-5.0) is None
+
+
+def test_a_profile_is_written_once_however_often_it_is_redated():
+    ctrl = MpcController(PARAMS, settings=PREVIEW_SETTINGS)
+    attach_preview(ctrl, "sensor")
+    h = np.linspace(0, 0.01, 22).reshape(2, 11)
+    for i in range(10):
+        meas = Measurement(t=0.005 * i, x=np.zeros(22), speed=20.0)
+        heights = h if i < 6 else h + 0.001  # a second profile from state 6 on
+        meas.preview = RoadPreview(t=0.005 * i - 0.05 + 1e-12 * i, ds=1.0, heights=heights)
+        ctrl.preview.road_forces(meas, ctrl.formulation)
+    assert ctrl.preview.profiles == 2 and ctrl.preview.too_old == 0
 
 
 def test_hold_fill():
