@@ -32,6 +32,7 @@ from controller.mpc.formulation import MpcFormulation
 from plant.state import Measurement
 
 TRACK_OF_TYRE = np.array([0, 1, 0, 1])  # FL, FR, RL, RR -> left (0) / right (1) track
+SAME_PROFILE_S = 0.1  # s, re-dated copies of one profile (half the wire's 0.2 s period)
 
 
 class RoadMap:
@@ -163,7 +164,7 @@ class LookAheadPreview(_MapPreview):
 
     def __init__(self, ctrl: Any, map_: RoadMap | None = None) -> None:
         super().__init__(ctrl, map_)
-        self._last: np.ndarray | None = None  # heights of the last profile written
+        self._last: tuple[float, np.ndarray] | None = None  # (t, heights) last written
         self.profiles = 0  # profiles written since reset
         self.too_old = 0  # profiles older than the odometer history (not written)
 
@@ -176,11 +177,13 @@ class LookAheadPreview(_MapPreview):
         m = self.map
         m.advance(float(meas.t), float(meas.speed))
         pv = getattr(meas, "preview", None)
-        # a profile is new when its heights are (the daemon's wire re-dates the same profile
-        # at every state: its t moves in the last bits, docs/preview.md)
+        # a profile is new unless its heights are the last one's and its date is within
+        # SAME_PROFILE_S of it (the daemon's wire re-dates one profile at every state, so its
+        # t moves a little; a flat road measured again later has the same heights)
         if pv is not None and pv.valid and not (
-                self._last is not None and np.array_equal(pv.heights, self._last)):
-            self._last = pv.heights
+                self._last is not None and abs(pv.t - self._last[0]) < SAME_PROFILE_S
+                and np.array_equal(pv.heights, self._last[1])):
+            self._last = (pv.t, pv.heights)
             s0 = m.s_at(pv.t)
             if s0 is None:
                 self.too_old += 1

@@ -49,6 +49,9 @@ def test_a_profile_is_written_once_however_often_it_is_redated():
         meas.preview = RoadPreview(t=0.005 * i - 0.05 + 1e-12 * i, ds=1.0, heights=heights)
         ctrl.preview.road_forces(meas, ctrl.formulation)
     assert ctrl.preview.profiles == 2 and ctrl.preview.too_old == 0
+    meas.preview = RoadPreview(t=0.25, ds=1.0, heights=h + 0.001)  # measured again later
+    ctrl.preview.road_forces(meas, ctrl.formulation)
+    assert ctrl.preview.profiles == 3
 
 
 def test_hold_fill():
