@@ -53,7 +53,8 @@ def _mpc(solver: str) -> Factory:
 
 def _mpc_preview(kind: str) -> Factory:
     """Factory for the MPC with road preview ('oracle', 'sensor', 'wheelbase'; design dict
-    options of make_mpc, 'settings' defaulting to the preview preset)."""
+    options of make_mpc, 'settings' defaulting to the preview preset), on the exact DAQP path
+    (with preview it gains 1-2 points of az_w over the 8-iteration IP, docs/control.md)."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
         from controller.mpc import make_mpc
@@ -65,7 +66,7 @@ def _mpc_preview(kind: str) -> Factory:
         if opts.get("settings") is None:
             opts["settings"] = PRESETS[opts["preset"]]
         opts["preview"] = kind
-        return make_mpc(params, opts, "ipm")
+        return make_mpc(params, opts, "daqp")
 
     factory.preview_oracle = kind == "oracle"  # type: ignore[attr-defined]  # offline only
     return factory

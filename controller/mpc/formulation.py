@@ -148,10 +148,12 @@ THESIS_SETTINGS = MpcSettings(damper_lag=False, iso_filters=False)
 TUNED_WEIGHTS = Weights(cab_z_acc=5.0, bpillar_z_wk=30.0, bpillar_x_wd=18.0)
 TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WEIGHTS,
                              tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05)
-# The tuned MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
+# The MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
 # mpc-preview-wheelbase): 0.3 s covers the wheelbase at 70 km/h (0.2 s) and what the preview
-# sensor still sees after its worst-case age (docs/preview.md).
-PREVIEW_SETTINGS = replace(TUNED_SETTINGS, preview_s=0.3)
+# sensor still sees after its worst-case age (docs/preview.md). Weights retuned with the oracle
+# on the random road (docs/control.md, headroom): lower b-pillar Wd (18 -> 9) and Wk (30 -> 20).
+PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
+PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
 PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS}
 
 
