@@ -39,6 +39,8 @@ class RoadMap:
     """Road heights (m) of two tracks on a ring of ``n_cells`` cells of ``cell`` m, and the
     odometer s(t) (m) of the front axle with the last ``history_s`` seconds of (t, s)."""
 
+    fuse_max = 8  # measurements a fused cell averages over (write)
+
     def __init__(self, cell: float = 0.05, length: float = 64.0,
                  history_s: float = 1.0) -> None:
         if not (cell > 0 and length > 2 * cell and history_s > 0):
@@ -51,6 +53,7 @@ class RoadMap:
 
     def reset(self) -> None:
         self.h = np.full((2, self.n_cells), np.nan)
+        self.count = np.zeros(self.n_cells)  # measurements fused into each cell (write)
         self.stamp = np.full(self.n_cells, -1, dtype=np.int64)  # absolute cell index held
         self.t: float | None = None
         self.s = 0.0
@@ -82,8 +85,11 @@ class RoadMap:
         ss = np.fromiter((h[1] for h in hist), float, len(hist))
         return float(np.interp(t, ts, ss))
 
-    def write(self, s0: float, ds: float, heights: np.ndarray) -> None:
-        """Heights (2, n) at s0 + j ds onto the cells they span (linear interpolation)."""
+    def write(self, s0: float, ds: float, heights: np.ndarray, fuse: bool = False) -> None:
+        """Heights (2, n) at s0 + j ds onto the cells they span (linear interpolation). With
+        ``fuse`` a cell that already holds this stretch of road keeps the mean of the last
+        ``fuse_max`` measurements of it (independent height noise shrinks as 1/sqrt(count)),
+        else the new value replaces it."""
         n = heights.shape[1]
         c0 = int(math.ceil(s0 / self.cell))
         c1 = int(math.floor((s0 + (n - 1) * ds) / self.cell))
@@ -93,8 +99,14 @@ class RoadMap:
         pos = (cells * self.cell - s0) / ds
         idx = cells % self.n_cells
         grid = np.arange(n, dtype=float)
+        seen = self.stamp[idx] == cells
+        count = np.where(seen, self.count[idx], 0) if fuse else np.zeros(idx.size)
+        gain = 1.0 / (count + 1.0)
         for track in (0, 1):
-            self.h[track, idx] = np.interp(pos, grid, heights[track])
+            new = np.interp(pos, grid, heights[track])
+            old = np.where(seen, self.h[track, idx], new)
+            self.h[track, idx] = old + gain * (new - old)
+        self.count[idx] = np.minimum(count + 1, self.fuse_max - 1)
         self.stamp[idx] = cells
 
     def heights(self, s: np.ndarray, track: np.ndarray) -> np.ndarray:
@@ -160,7 +172,10 @@ class _MapPreview:
 
 
 class LookAheadPreview(_MapPreview):
-    """R from the preview sensor's profiles (Measurement.preview)."""
+    """R from the preview sensor's profiles (Measurement.preview), each stretch of road the
+    mean of the profiles that saw it (``fuse``; RoadMap.write)."""
+
+    fuse = True
 
     def __init__(self, ctrl: Any, map_: RoadMap | None = None) -> None:
         super().__init__(ctrl, map_)
@@ -188,7 +203,7 @@ class LookAheadPreview(_MapPreview):
             if s0 is None:
                 self.too_old += 1
             else:
-                m.write(s0, pv.ds, pv.heights)
+                m.write(s0, pv.ds, pv.heights, fuse=self.fuse)
                 self.profiles += 1
         return self._forces(meas, f)
 

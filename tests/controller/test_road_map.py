@@ -29,6 +29,19 @@ def test_map_writes_interpolates_and_forgets_overwritten_cells():
     assert m.heights(np.array([2.2]), np.array([0]))[0] == pytest.approx(0.03)
 
 
+def test_fused_cells_average_repeated_measurements_of_the_same_road():
+    m = RoadMap(cell=0.1, length=4.0)
+    rng = np.random.default_rng(2)
+    truth = np.array([[0.01, 0.02, 0.03], [0.0, 0.0, 0.0]])
+    noisy = [truth + rng.normal(0, 0.003, truth.shape) for _ in range(5)]
+    for h in noisy:
+        m.write(1.0, 0.5, h, fuse=True)
+    np.testing.assert_allclose(m.heights(np.array([1.0, 1.5, 2.0]), np.zeros(3, int)),
+                               np.mean(noisy, axis=0)[0], atol=1e-12)
+    m.write(1.0, 0.5, truth)  # not fused: replaces
+    assert m.heights(np.array([1.5]), np.array([0]))[0] == pytest.approx(0.02)
+
+
 def test_odometer_integrates_speed_and_looks_back():
     m = RoadMap()
     for i in range(11):
