@@ -91,12 +91,12 @@ class RoadMap:
         ``fuse_max`` measurements of it (independent height noise shrinks as 1/sqrt(count)),
         else the new value replaces it."""
         n = heights.shape[1]
-        c0 = int(math.ceil(s0 / self.cell))
-        c1 = int(math.floor((s0 + (n - 1) * ds) / self.cell))
+        c0 = int(math.ceil(s0 / self.cell - 1e-9))  # cells on the profile's ends count
+        c1 = int(math.floor((s0 + (n - 1) * ds) / self.cell + 1e-9))
         if c1 < c0:
             c1 = c0 = int(round(s0 / self.cell))
         cells = np.arange(c0, c1 + 1)
-        pos = (cells * self.cell - s0) / ds
+        pos = np.clip((cells * self.cell - s0) / ds, 0.0, n - 1.0)
         idx = cells % self.n_cells
         grid = np.arange(n, dtype=float)
         seen = self.stamp[idx] == cells
