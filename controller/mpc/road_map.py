@@ -117,7 +117,9 @@ class RoadMap:
         i0, i1 = c % self.n_cells, (c + 1) % self.n_cells
         h0 = np.where(self.stamp[i0] == c, self.h[track, i0], np.nan)
         h1 = np.where(self.stamp[i1] == c + 1, self.h[track, i1], np.nan)
-        return h0 + frac * (h1 - h0)
+        h = h0 + frac * (h1 - h0)
+        h = np.where(frac < 1e-9, h0, h)  # on a cell: its own value (the next may be unknown)
+        return np.where(frac > 1 - 1e-9, h1, h)
 
     def road_forces(self, meas: Measurement, f: MpcFormulation, offsets: np.ndarray,
                     k_t: np.ndarray, c_t: np.ndarray, slope_ds: float) -> np.ndarray:
