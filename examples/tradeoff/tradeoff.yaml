@@ -49,15 +49,21 @@ families:
     reference: true       # drawn, not in the Pareto front
     lines:
       - {knob: options.rho, values: [0.35, 0.5, 0.85, 1.4, 2.0]}            # default 0.85
-  # Skipped, with a message, until they are in controller/registry.py (issue 17).
+  # The MPC with road preview (controller/mpc/formulation.py PREVIEW_WEIGHTS: bpillar_z_wk 20,
+  # bpillar_x_wd 9, the rest as tuned; 0.3 s of preview, DAQP): the look-ahead sensor of
+  # plant/params/preview.yaml, and the oracle (the exact road ahead: the semi-active bound).
   - family: mpc-preview
     controller: mpc-preview
-    options: {preset: tuned}
+    options: {preset: preview}
     lines:
-      - {knob: weights.bpillar_z_wk, values: [10, 20, 30, 45, 60]}
+      - {knob: weights.bpillar_z_wk, values: [10, 15, 20, 30]}
+      - {knob: weights.bpillar_x_wd, values: [4.5, 9, 18]}
+      - {knob: weights.tire, relative: true, values: [0.5, 1, 2]}
   - family: mpc-oracle    # the semi-active bound: knows the road ahead
     controller: mpc-oracle
     reference: true
-    options: {preset: tuned}
+    options: {preset: preview}
     lines:
-      - {knob: weights.bpillar_z_wk, values: [10, 20, 30, 45, 60]}
+      - {knob: weights.bpillar_z_wk, values: [10, 15, 20, 30]}
+      - {knob: weights.bpillar_x_wd, values: [4.5, 9, 18]}
+      - {knob: weights.tire, relative: true, values: [0.5, 1, 2]}

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
-from hil.campaign.spec import MPC_FAMILY, PASSIVE, Campaign, ParamsFile, RunSpec
+from hil.campaign.spec import MPC_DEFAULT_PRESET, MPC_FAMILY, PASSIVE, Campaign, ParamsFile, RunSpec
 from hil.campaign.table import ResultStore, flatten_metrics
 
 DT_CTRL = 0.005  # s, controller period (thesis Ts), as hil.commands.simulate
@@ -82,7 +82,7 @@ def build_controller(run: RunSpec, params: Any) -> Any:
         if c.weights:
             from controller.mpc.formulation import PRESETS
 
-            base = PRESETS[opts.get("preset", "tuned")]
+            base = PRESETS[opts.get("preset", MPC_DEFAULT_PRESET.get(c.name, "tuned"))]
             w: dict[str, Any] = {k: tuple(float(x) for x in v) if isinstance(v, list)
                                  else float(v) for k, v in c.weights.items()}
             opts["settings"] = replace(base, weights=replace(base.weights, **w))

@@ -34,7 +34,11 @@ from typing import Any
 from plant.params.yaml_file import read_yaml
 
 PASSIVE = "passive"
-MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c")
+MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c", "mpc-daqp", "mpc-oracle", "mpc-preview",
+              "mpc-preview-wheelbase")
+# The preset an MPC's weight overrides start from when the spec names none (the factory's own).
+MPC_DEFAULT_PRESET = {"mpc-oracle": "preview", "mpc-preview": "preview",
+                      "mpc-preview-wheelbase": "preview"}
 # Options each registry factory reads from a design_params dict (controller/registry.py and the
 # factories it calls), with their YAML types; a key not listed here would be ignored silently
 # by the factory, so the spec refuses it.
@@ -51,6 +55,8 @@ CONTROLLER_OPTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     "mpc": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-osqp": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-c": {"preset": (str,), "time_budget_s": _NUM},
+    **{name: {"preset": (str,), "time_budget_s": _NUM}
+       for name in ("mpc-daqp", "mpc-oracle", "mpc-preview", "mpc-preview-wheelbase")},
 }
 TOP_KEYS = ("name", "controllers", "scenarios", "seeds", "road_classes", "speeds", "durations",
             "params", "design_params", "runs", "report")
