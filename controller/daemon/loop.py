@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from controller.blas_threads import single_threaded_blas
 from controller.daemon import safety as S
 from controller.daemon import watchdog as W
 from controller.daemon.config import DaemonConfig
@@ -82,6 +83,7 @@ def setup_realtime(cfg: DaemonConfig) -> RealtimeReport:
         except (OSError, AttributeError) as exc:
             warnings.append(f"realtime.sched_fifo (priority {rt.priority}) not permitted: {exc};"
                             " running at SCHED_OTHER (grant CAP_SYS_NICE or LimitRTPRIO)")
+    single_threaded_blas()  # one BLAS thread: its pool's wake-ups cost milliseconds a cycle
     try:
         aff = tuple(sorted(os.sched_getaffinity(0)))
     except OSError:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.blas_threads import single_threaded_blas
 from plant.preview import RoadPreview
 from plant.state import N_STATES, Measurement
 
@@ -269,6 +270,7 @@ def _worker_main(conn, spec: WorkerSpec) -> None:  # pragma: no cover - runs in 
     try:
         normal_priority()
         ctrl, budget_attr = build_warm_controller(spec)
+        single_threaded_blas()  # as the loop's process (controller/blas_threads.py)
         gc.collect()
         gc.freeze()
         gc.disable()

@@ -225,9 +225,11 @@ def _lockstep(params, exc, fast_name: str, base_name: str, report: dict, gc_off:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from controller.blas_threads import single_threaded_blas
     from hil.offline import PLANT_DT
     from plant.scenarios import build_scenario
 
+    single_threaded_blas()  # as in the daemon's processes (controller/blas_threads.py)
     params = load_params()
     duration = getattr(args, "duration", 10.0)
     names = [s.strip() for s in getattr(args, "solvers", ",".join(SOLVERS)).split(",") if s]
