@@ -491,8 +491,9 @@ class ControlLoop:
         else:
             before = self.wd.mode
             self.wd.on_skipped(min(ev.t_arrival, now), ev.seq)
-            for f in self.wd.last_kinds:
-                st.input_faults[f] += 1
+            # its sequence kinds (a gap, a repeat, late) are the watchdog's counts only, as
+            # for a solved state: input_faults would otherwise depend on the read batches
+            st.input_faults[W.STALE] += 1
             self._mode_changed(before, seq64)
         if not self._stale_run:
             self.log.emit("warning", "stale_state", seq=ev.seq, seq64=seq64,

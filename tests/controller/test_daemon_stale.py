@@ -116,12 +116,9 @@ def test_an_answer_stalled_past_the_alias_window_before_its_send_is_not_sent():
     assert 8 in answered2 and not skipped2 and loop2.summary()["late_unsent"] == 0
 
 
-def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
-    """A state superseded in one read (batch) gets the passive fallback at once when the states
-    after it in the batch follow it +1 each; behind a gap (states lost between) the number of
-    newer states is not known (mod 15 a gap of 16 looks like 1): left unanswered."""
-    import time
-
+def _inline_passive_loop(ch: str):
+    """A ControlLoop (inline passive controller) on the in-process virtual channel ``ch``,
+    fed by the test through on_frames: (loop, bus, worker); the caller stops both."""
     import can
 
     from controller.daemon.config import load_config
@@ -130,11 +127,8 @@ def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
     from controller.daemon.main import worker_spec
     from controller.daemon.wire import DbcWire
     from controller.daemon.worker import make_worker
-    from dbc.codec import Codec
-    from hil.benchmarks.loop import _states
     from tests.controller.daemon_bus import PARAMS
 
-    ch = "superseded-chain"
     cfg = load_config(None, {
         "bus": {"interface": "virtual", "channel": ch},
         "controller": {"name": "passive", "executor": "inline"},
@@ -143,7 +137,20 @@ def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
     bus = can.Bus(interface="virtual", channel=ch)
     worker = make_worker(cfg, worker_spec(cfg))
     worker.start()
-    loop = ControlLoop(cfg, bus, DbcWire(), worker, PARAMS, JsonLog("error"))
+    return ControlLoop(cfg, bus, DbcWire(), worker, PARAMS, JsonLog("error")), bus, worker
+
+
+def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
+    """A state superseded in one read (batch) gets the passive fallback at once when the states
+    after it in the batch follow it +1 each; behind a gap (states lost between) the number of
+    newer states is not known (mod 15 a gap of 16 looks like 1): left unanswered."""
+    import time
+
+    from dbc.codec import Codec
+    from hil.benchmarks.loop import _states
+
+    ch = "superseded-chain"
+    loop, bus, worker = _inline_passive_loop(ch)
     recs: list[dict] = []
     loop.on_command = lambda msg, r: recs.append(r)
     states = _states(40, Codec())
@@ -170,6 +177,42 @@ def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
         new = recs[n:]
         assert [r["seq"] for r in new] == [23 % 15], [(r["seq"], r["reason"]) for r in new]
         assert loop.stats.stale_skipped >= 3 and loop.stats.stale_answered == 2
+    finally:
+        worker.stop()
+        bus.shutdown()
+
+
+def test_a_sequence_gap_is_counted_alike_whether_its_state_is_solved_or_superseded():
+    """A state behind a sequence gap is one watchdog fault `missing` (watchdog_faults) whether
+    the loop solves it or skips it as superseded: input_faults counts the frames' and the
+    content's faults and, for a skipped state, `stale`; not the gap only when it was skipped
+    (the fuzz of tests/controller/test_daemon_fuzz_vcan.py found the count depending on the
+    read batches, i.e. on timing)."""
+    import time
+
+    from dbc.codec import Codec
+    from hil.benchmarks.loop import _states
+
+    ch = "gap-counted-alike"
+    loop, bus, worker = _inline_passive_loop(ch)
+    states = _states(20, Codec())
+
+    def feed(ks):
+        now = time.time()
+        batch = [m for k in ks for m in states[k]]
+        for m in batch:
+            m.timestamp = now
+        loop.on_frames(batch, loop.clock())
+
+    try:
+        for k in range(10):
+            feed([k])
+        feed([11])  # 10 lost: 11 solved behind the gap
+        feed([13, 14])  # 12 lost: 13 behind the gap, superseded by 14 in the same read
+        s = loop.summary()
+        assert s["stale_superseded"] == 1
+        assert s["watchdog_faults"]["missing"] == 2, s["watchdog_faults"]
+        assert s["input_faults"] == {"stale": 1}, s["input_faults"]
     finally:
         worker.stop()
         bus.shutdown()
