@@ -30,8 +30,10 @@ liveness waits. Asserted:
   the bursts (superseded, answered);
 - after the fuzz, the first recover_cycles clean states bring ACTIVE answers back.
 
-The seed is in the test id: ``pytest 'tests/controller/test_daemon_fuzz_vcan.py::...[seed7]'``
-reproduces a failure.
+The seed is in the test id (``...::test_daemon_process_survives_seeded_fuzz[seed7-unfiltered]``
+under ``truck-hil vcan-run -- .venv/bin/python -m pytest -m vcan``) reproduces a failure; two
+runs: one without the daemon's kernel receive filters (it sees and counts every foreign
+frame), one with them (bus.filter_pgns, as on the rig: frames outside them never reach it).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ from tests.hil.test_hil_vcan import LOCKSTEP_CFG, Rig
 
 pytestmark = pytest.mark.vcan
 
-SEEDS = (7, 22)
+RUNS = ((7, False), (22, True))  # (seed, kernel receive filters)
 RECOVER = 20  # watchdog.recover_cycles (the daemon's default, set explicitly below)
 TAIL = RECOVER + 10  # clean states after the fuzz
 ANSWER_WAIT_S = 60.0  # liveness only: UML on a loaded host can stall for seconds
@@ -73,9 +75,9 @@ INPUT_IDS = dbm.STATE_IDS + dbm.PREVIEW_IDS
 FRAME_FAULT = {E2EStatus.WRONG_CRC: "crc", E2EStatus.WRONG_LENGTH: "length",
                E2EStatus.WRONG_SOURCE: "wrong_source", E2EStatus.WRONG_SEQUENCE: "missing",
                E2EStatus.REPEATED: "repeated", E2EStatus.OUT_OF_RANGE: "out_of_range"}
-NOT_INPUT_PGNS = {CODEC.layouts[n].pgn for n in (dbm.COMMAND_MESSAGE,
-                                                 dbm.CONTROLLER_STATUS_MESSAGE,
-                                                 dbm.DAMPER_STATUS_MESSAGE)}
+# bus.filter_pgns: the kernel admits these PGNs (EDP, DP, PF, PS) from any priority and
+# source, extended frames only (docs/daemon.md)
+FILTER_PGNS = {CODEC.layouts[n].pgn for n in (*INPUT_NAMES, dbm.COMMAND_MESSAGE)}
 
 
 def _msg(fid: int, data, extended: bool = True) -> can.Message:
@@ -90,8 +92,10 @@ def _with_id(m: can.Message, fid: int, extended: bool = True) -> can.Message:
 # ------------------------------------------------------------------------- reference model
 @dataclass
 class Model:
-    """What the daemon must make of each frame, from the specification (module docstring)."""
+    """What the daemon must make of each frame, from the specification (module docstring).
+    ``filters``: the daemon's kernel receive filters are on (bus.filter_pgns)."""
 
+    filters: bool = False
     last: dict[str, int] = field(default_factory=dict)  # P11: last accepted counter per message
     pending: dict[str, tuple] = field(default_factory=dict)  # cycle: (counter, state number)
     ppending: dict[str, int] = field(default_factory=dict)  # preview profile being assembled
@@ -124,6 +128,10 @@ class Model:
               implausible: bool = False):
         """One frame (``src``: the state number of the cycle it was made from); returns the
         complete state (state number, answerable, ACTIVE allowed) it makes, if any."""
+        if self.filters and not (m.is_extended_id and (m.arbitration_id >> 8) & 0x3FFFF
+                                 in FILTER_PGNS):
+            self.counts["filtered"] += 1  # never reaches the daemon
+            return None
         lay, status, _ = CODEC.classify(m)
         name = lay.name if lay is not None else "UNKNOWN"
         if status is E2EStatus.WRONG_SEQUENCE:  # counter 15: rejected, history dropped
@@ -195,9 +203,9 @@ class Script:
     """The fuzz script of one seed, with the model's expectations filled in. Every part of a
     step is (frame, state number of the cycle it comes from or None, model flags)."""
 
-    def __init__(self, seed: int, n_steps: int) -> None:
+    def __init__(self, seed: int, n_steps: int, filters: bool = False) -> None:
         self.rng = rng = np.random.default_rng(seed)
-        self.model = Model()
+        self.model = Model(filters=filters)
         self.k = 0  # next state number (seq64)
         self.p = 0  # next preview profile number
         self.sent_cycles: dict[int, list[can.Message]] = {}
@@ -487,14 +495,17 @@ class Peer:
                 self.unmatched.append((step.answers, cmd))
 
 
-@pytest.mark.parametrize("seed", SEEDS, ids=lambda s: f"seed{s}")
-def test_daemon_process_survives_seeded_fuzz(vcan0, tmp_path, seed):
-    script = Script(seed, n_steps=220)
+@pytest.mark.parametrize("seed,filters", RUNS,
+                         ids=[f"seed{s}-{'filtered' if f else 'unfiltered'}" for s, f in RUNS])
+def test_daemon_process_survives_seeded_fuzz(vcan0, tmp_path, seed, filters):
+    """One seed; ``filters``: the daemon with its kernel receive filters (bus.filter_pgns,
+    as on the rig) or without (it then sees and counts every foreign frame)."""
+    script = Script(seed, n_steps=220, filters=filters)
     model = script.model
     rig = Rig(tmp_path, vcan0)
     peer = Peer(vcan0)
     try:
-        d = rig.start_daemon("skyhook", config=_cfg(script), filters=False)
+        d = rig.start_daemon("skyhook", config=_cfg(script), filters=filters)
         t0 = time.monotonic()
         for step in script.steps:
             try:
@@ -513,7 +524,8 @@ def test_daemon_process_survives_seeded_fuzz(vcan0, tmp_path, seed):
         rig.close()
     err = (rig.tmp / "daemon.err").read_text(errors="replace")
     n_frames = sum(len(s.frames) for s in script.steps)
-    print(f"seed {seed}: {len(script.steps)} steps, {n_frames} frames, {model.states} states, "
+    print(f"seed {seed}: {len(script.steps)} steps, {n_frames} frames "
+          f"({model.counts['filtered']} outside the filters), {model.states} states, "
           f"{len(peer.commands)} commands in {t_fuzz:.1f} s")
 
     # -- alive, clean exit ------------------------------------------------------------------
