@@ -160,14 +160,18 @@ def test_mpc_preview_in_the_solver_process_answers_as_it_does_offline():
     local.time_budget_s = 1.0
     want = [tuple(np.asarray(local.command(m), dtype=float).tolist()) for m in meas]
     assert local.preview.profiles == 2  # the two profiles, each written once
-    assert remote == want
+    # the same answers to a micro-newton, not bit for bit: two processes' BLAS sums may round
+    # differently (thread count, array alignment); the preview itself crosses bit for bit
+    # (test above), and without it the answers differ by newtons
+    np.testing.assert_allclose(remote, want, rtol=1e-9, atol=1e-6)
     blind = make_controller("mpc-preview", P, P)
     blind.reset()
     blind.time_budget_s = 1.0
     without = [tuple(np.asarray(blind.command(Measurement(t=m.t, x=m.x, speed=m.speed,
                                                           seq=m.seq)), dtype=float).tolist())
                for m in meas]
-    assert without[:15] == want[:15] and without[15:] != want[15:]
+    np.testing.assert_allclose(without[:15], want[:15], rtol=1e-9, atol=1e-6)
+    assert np.abs(np.array(without[15:]) - np.array(want[15:])).max() > 1.0
 
 
 def test_the_daemon_accepts_the_preview_controllers_and_refuses_the_oracle(capsys):
