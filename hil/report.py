@@ -76,7 +76,7 @@ def headroom_share(change: Mapping[str, Any], bound: Mapping[str, Any]) -> float
     c, b = change.get(HEADROOM_METRIC), bound.get(HEADROOM_METRIC)
     if c is None or b is None or not b < 0:
         return None
-    return 100.0 * float(c) / float(b) + 0.0  # + 0.0: passive's -0.0 as 0.0
+    return 100.0 * (float(c) / float(b)) + 0.0  # the bound itself exactly 100; -0.0 as 0.0
 
 
 def add_headroom_shares(results: dict[str, dict[str, dict[str, Any]]]
