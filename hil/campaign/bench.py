@@ -93,9 +93,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                        for c in METRIC_COLUMNS)
             e = engine.setdefault(n, {"workers": n, "wall_s": wall, "failed": 0,
                                       "start_s": res.extra["start_s"],
+                                      "close_s": res.extra["close_s"],
+                                      "running_s": wall - res.extra["start_s"]
+                                      - res.extra["close_s"],
                                       "equal_to_bare_loop": True})
             e["wall_s"] = min(e["wall_s"], wall)
             e["start_s"] = min(e["start_s"], res.extra["start_s"])
+            e["close_s"] = min(e["close_s"], res.extra["close_s"])
+            e["running_s"] = min(e["running_s"],
+                                 wall - res.extra["start_s"] - res.extra["close_s"])
             e["failed"] += res.failed
             e["equal_to_bare_loop"] = e["equal_to_bare_loop"] and same
             e["run_s_sum"] = sum(r["wall_time_s"] or 0.0 for r in res.rows)
@@ -116,6 +122,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         running = one["wall_s"] - one["start_s"]
         report["overhead_per_run_running_s"] = (running - bare) / len(campaign.runs)
         report["overhead_running_pct"] = 100.0 * (running / bare - 1.0)
+        # the runs alone: without the cluster's start and close (fixed costs, not per run)
+        report["overhead_per_run_runs_only_s"] = (one["running_s"] - bare) / len(campaign.runs)
+        report["overhead_runs_only_pct"] = 100.0 * (one["running_s"] / bare - 1.0)
+        report["speedup_runs_only"] = one["running_s"] / most["running_s"]
         report["speedup"] = one["wall_s"] / most["wall_s"]
         report["speedup_workers"] = most["workers"]
     report["load_average_after"] = list(os.getloadavg())
@@ -130,7 +140,7 @@ def format_report(report: dict[str, Any]) -> str:
              f"bare loop (one process): {report['bare_loop_s']:.2f} s"]
     for e in report["engine"]:
         lines.append(f"engine, {e['workers']} worker(s): {e['wall_s']:.2f} s (start "
-                     f"{e['start_s']:.2f} s, runs' own time "
+                     f"{e['start_s']:.2f} s, close {e.get('close_s', 0.0):.2f} s, runs' own time "
                      f"{e['run_s_sum']:.2f} s, failed {e['failed']}, metrics equal to the bare "
                      f"loop: {e['equal_to_bare_loop']})")
     lines.append(f"one run's own time, s: {'':14} {'n':>4} {'p50':>7} {'p99':>7} {'max':>7}")
@@ -151,6 +161,10 @@ def format_report(report: dict[str, Any]) -> str:
                      f"a run, {report['overhead_pct']:+.1f} % (goal < 5 %); without the "
                      f"cluster's start {report['overhead_per_run_running_s'] * 1e3:.0f} ms a "
                      f"run, {report['overhead_running_pct']:+.1f} %")
+        lines.append(f"the runs alone (without the cluster's start and close): speed-up "
+                     f"{report['speedup_runs_only']:.2f}x, overhead "
+                     f"{report['overhead_per_run_runs_only_s'] * 1e3:.0f} ms a run, "
+                     f"{report['overhead_runs_only_pct']:+.1f} %")
     return "\n".join(lines)
 
 

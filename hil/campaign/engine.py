@@ -181,7 +181,7 @@ class CampaignResult:
     """What run_campaign did: every row of the campaign and how many runs it ran or skipped.
 
     wall_time_s: the whole call (cluster start and close included); extra['start_s']: until
-    the cluster had its workers.
+    the cluster had its workers; extra['close_s']: closing the LocalCluster (0 for --scheduler).
     """
 
     rows: list[dict[str, Any]]
@@ -289,11 +289,13 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
                 bar.close()
             address = str(client.scheduler.address) if client.scheduler else ""
     finally:
+        t_close = time.perf_counter()
         if cluster is not None:
             cluster.close()
+        close_s = time.perf_counter() - t_close
     ordered = [rows[k] for k in runs if k in rows]
     return CampaignResult(ordered, len(todo), len(done), failed, time.perf_counter() - t0,
-                          nworkers, address, {"start_s": start_s})
+                          nworkers, address, {"start_s": start_s, "close_s": close_s})
 
 
 def run_serial(runs: Sequence[RunSpec], campaign: str = "") -> list[dict[str, Any]]:

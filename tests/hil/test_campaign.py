@@ -365,8 +365,15 @@ def test_bench_campaign_target_measures_1_and_2_workers_against_the_bare_loop(ca
         (rep["engine"][0]["wall_s"] - rep["bare_loop_s"]) / 2)
     for s in [rep["bare_run_s"]] + [e["run_s"] for e in rep["engine"]]:
         assert s["n"] == 2 and 0 < s["p50_s"] <= s["p99_s"] <= s["max_s"]
+    for e in rep["engine"]:  # the runs alone: the wall time less the cluster's start and close
+        assert e["close_s"] > 0 and 0 < e["running_s"] < e["wall_s"] - e["start_s"]
+    one, two = rep["engine"]
+    assert rep["speedup_runs_only"] == pytest.approx(one["running_s"] / two["running_s"])
+    assert rep["overhead_per_run_runs_only_s"] == pytest.approx(
+        (one["running_s"] - rep["bare_loop_s"]) / 2)
     text = bench.format_report(rep)
     assert "speed-up 2 workers vs 1" in text and "p99" in text and "engine overhead" in text
+    assert "the runs alone" in text
 
 
 def test_evaluate_layout_over_seeds_matches_evaluate_per_seed():
