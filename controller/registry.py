@@ -51,6 +51,10 @@ def _mpc(solver: str) -> Factory:
     return factory
 
 
+# The preset each preview MPC starts from (controller/mpc/formulation.py PRESETS).
+DEFAULT_PRESET = {"oracle": "preview", "sensor": "preview-sensor", "wheelbase": "preview"}
+
+
 def _mpc_preview(kind: str) -> Factory:
     """Factory for the MPC with road preview ('oracle', 'sensor', 'wheelbase'; design dict
     options of make_mpc, 'settings' defaulting to the preview preset), on the exact DAQP path
@@ -62,7 +66,7 @@ def _mpc_preview(kind: str) -> Factory:
 
         opts = dict(design) if isinstance(design, dict) else (
             {} if design is None else {"design_params": design})
-        opts.setdefault("preset", "preview")
+        opts.setdefault("preset", DEFAULT_PRESET[kind])
         if opts.get("settings") is None:
             opts["settings"] = PRESETS[opts["preset"]]
         opts["preview"] = kind

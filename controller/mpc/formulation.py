@@ -154,7 +154,13 @@ TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WE
 # on the random road (docs/control.md, headroom): lower b-pillar Wd (18 -> 9) and Wk (30 -> 20).
 PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
 PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
-PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS}
+# mpc-preview's own tuning for the look-ahead sensor's noisy road (seeds 0-4): Wd 6, tyre
+# weights x1.8 of the tuned (4.5, 4.5, 1.8, 1.8): az_w -17.1 %, front tyre -3.2 %, ax_w -30.5 %
+# (with the preview preset: -16.9, -1.1, -40.9).
+PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, bpillar_x_wd=6.0, tire=(4.5, 4.5, 1.8, 1.8))
+PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
+PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
+           "preview-sensor": PREVIEW_SENSOR_SETTINGS}
 
 
 @dataclass(frozen=True)

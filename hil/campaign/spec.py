@@ -37,7 +37,7 @@ PASSIVE = "passive"
 MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c", "mpc-daqp", "mpc-oracle", "mpc-preview",
               "mpc-preview-wheelbase")
 # The preset an MPC's weight overrides start from when the spec names none (the factory's own).
-MPC_DEFAULT_PRESET = {"mpc-oracle": "preview", "mpc-preview": "preview",
+MPC_DEFAULT_PRESET = {"mpc-oracle": "preview", "mpc-preview": "preview-sensor",
                       "mpc-preview-wheelbase": "preview"}
 # Options each registry factory reads from a design_params dict (controller/registry.py and the
 # factories it calls), with their YAML types; a key not listed here would be ignored silently
