@@ -2,10 +2,10 @@
 
 numpy and scipy call OpenBLAS, whose thread pool (one thread per core by default) takes over
 matrix-vector products above its size threshold. On a 5 ms cycle that is a loss: waking the
-pool's threads costs more than the product (measured with the preview MPC, whose per-cycle
-products reach 1600 x 300: single 4-10 ms cycles on 2 cores, none above 0.8 ms with one
-thread; docs/control.md, "Headroom"). The daemon's loop and solver processes and the
-controller benchmark call :func:`single_threaded_blas` once at start.
+pool's threads costs more than the product, and the preview MPC's per-cycle products (up to
+1600 x 300) are above the threshold (docs/control.md, "Headroom": the bench's maxima with and
+without the pool). The daemon's loop and solver processes and the controller benchmark call
+:func:`single_threaded_blas` once at start.
 """
 
 from __future__ import annotations

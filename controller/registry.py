@@ -58,7 +58,7 @@ DEFAULT_PRESET = {"oracle": "preview", "sensor": "preview-sensor", "wheelbase": 
 def _mpc_preview(kind: str) -> Factory:
     """Factory for the MPC with road preview ('oracle', 'sensor', 'wheelbase'; design dict
     options of make_mpc, 'settings' defaulting to the preview preset), on the exact DAQP path
-    (with preview it gains 1-2 points of az_w over the 8-iteration IP, docs/control.md)."""
+    (with preview the exact answer is worth it over the 8-iteration IP: docs/control.md)."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
         from controller.mpc import make_mpc

@@ -446,23 +446,13 @@ class Codec:
     def decode_state(self, messages: list[can.Message]) -> TruckStateFrame:
         """Decode one complete cycle (five frames, any order), checking id, length, CRC, counter
         consistency and range; raises FrameError. Receivers use StateReceiver instead."""
-        by_id = {m.arbitration_id: m for m in messages}
-        frames = []
-        for fid in self.state_ids:
-            m = by_id.get(fid)
-            if m is None:
-                raise FrameError(E2EStatus.TIMED_OUT, f"state frame 0x{fid:08X} missing")
-            self.check_e2e(m)
-            frames.append(m.data)
-        counters = {f[1] & 0x0F for f in frames}
-        if len(counters) != 1:
-            raise FrameError(E2EStatus.WRONG_SEQUENCE, f"state frames of mixed cycles {counters}")
+        frames = self.checked_cycle(messages, self.state_ids, "state")
         vals = self.state.unpack(frames)
         bad = self.state.out_of_range(vals)
         if bad:
             raise FrameError(E2EStatus.OUT_OF_RANGE, bad)
         ts = max(float(m.timestamp or 0.0) for m in messages)
-        return self._state_from_values(vals, counters.pop(), ts)
+        return self._state_from_values(vals, frames[0][1] & 0x0F, ts)
 
     def quantize_state(self, frame: TruckStateFrame) -> TruckStateFrame:
         """What a receiver decodes from encode_state(frame): same seq % 15, quantised x."""
@@ -590,6 +580,24 @@ class Codec:
         if (data[1] & 0x0F) >= COUNTER_MODULUS:
             return lay, E2EStatus.WRONG_SEQUENCE, f"{lay.name} counter 15 is invalid in P11"
         return lay, None, ""
+
+    def checked_cycle(self, messages: list[can.Message], ids: tuple[int, ...] | list[int],
+                      what: str) -> list[bytearray]:
+        """The payloads of one multi-frame cycle in ``ids`` order (messages in any order),
+        each E2E-checked, all with the same counter; FrameError names the missing frame or the
+        mixed counters."""
+        by_id = {m.arbitration_id: m for m in messages}
+        frames = []
+        for fid in ids:
+            m = by_id.get(fid)
+            if m is None:
+                raise FrameError(E2EStatus.TIMED_OUT, f"{what} frame 0x{fid:08X} missing")
+            self.check_e2e(m)
+            frames.append(m.data)
+        counters = {f[1] & 0x0F for f in frames}
+        if len(counters) != 1:
+            raise FrameError(E2EStatus.WRONG_SEQUENCE, f"{what} frames of mixed cycles {counters}")
+        return frames
 
     def check_e2e(self, msg: can.Message) -> MessageLayout:
         lay, status, detail = self.classify(msg)

@@ -137,24 +137,13 @@ class PreviewCodec:
         from dbc.codec import FrameError
         from dbc.e2e import E2EStatus
 
-        by_id = {m.arbitration_id: m for m in messages}
-        frames = []
-        for fid in self.ids:
-            m = by_id.get(fid)
-            if m is None:
-                raise FrameError(E2EStatus.TIMED_OUT, f"preview frame 0x{fid:08X} missing")
-            self.codec.check_e2e(m)
-            frames.append(m.data)
-        counters = {f[1] & 0x0F for f in frames}
-        if len(counters) != 1:
-            raise FrameError(E2EStatus.WRONG_SEQUENCE,
-                             f"preview frames of mixed profiles {sorted(counters)}")
+        frames = self.codec.checked_cycle(messages, self.ids, "preview")
         vals = self.group.unpack(frames)
         bad = self.group.out_of_range(vals)
         if bad:
             raise FrameError(E2EStatus.OUT_OF_RANGE, bad)
         ts = max(float(m.timestamp or 0.0) for m in messages)
-        return self.decode_values(vals, counters.pop(), ts)
+        return self.decode_values(vals, frames[0][1] & 0x0F, ts)
 
 
 class PreviewAssembler:

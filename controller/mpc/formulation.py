@@ -46,8 +46,8 @@ from controller.design_model import (
     N_OUTPUTS,
     DesignModel,
     Maxima,
-    StateSpace,
 )
+from controller.mpc.augment import pad_outputs, with_iso_filters, with_lag
 from controller.mpc.prediction import TAILS, RoadSettings, prediction_model
 from controller.mpc.preview import discretise_input as _discretise_input
 from controller.mpc.preview import preview_steps, road_columns
@@ -150,13 +150,12 @@ TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WE
                              tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05)
 # The MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
 # mpc-preview-wheelbase): 0.3 s covers the wheelbase at 70 km/h (0.2 s) and what the preview
-# sensor still sees after its worst-case age (docs/preview.md). Weights retuned with the oracle
-# on the random road (docs/control.md, headroom): lower b-pillar Wd (18 -> 9) and Wk (30 -> 20).
+# sensor still sees after its worst-case age (docs/preview.md). With the road known, lower
+# b-pillar weights (Wk 20, Wd 9) do better on the random road (docs/control.md, "Headroom").
 PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
 PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
-# mpc-preview's own tuning for the look-ahead sensor's noisy road (seeds 0-4): Wd 6, tyre
-# weights x1.8 of the tuned (4.5, 4.5, 1.8, 1.8): az_w -17.1 %, front tyre -3.2 %, ax_w -30.5 %
-# (with the preview preset: -16.9, -1.1, -40.9).
+# mpc-preview's weights: the sensor's noisy road asks for a lower Wd (6) and tyre weights x1.8
+# of the tuned ones (4.5, 4.5, 1.8, 1.8), to hold the front tyre force (docs/control.md).
 PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, bpillar_x_wd=6.0, tire=(4.5, 4.5, 1.8, 1.8))
 PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
 PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
@@ -248,81 +247,6 @@ class QpData:
         return float(U @ self.H @ U + 2 * self.g @ U)
 
 
-def _with_lag(sys: StateSpace, tau: float) -> StateSpace:
-    """Append the dampers' first-order lag w' = (u - w)/tau: the force acting is w (a state),
-    the input is the demand. Outputs' direct force terms move onto w."""
-    n, m = sys.B.shape
-    A = np.block([[sys.A, sys.B], [np.zeros((m, n)), -np.eye(m) / tau]])
-    B = np.vstack([np.zeros((n, m)), np.eye(m) / tau])
-    C = np.hstack([sys.C, sys.D])
-    names = sys.state_names + tuple(f"lag_{i}" for i in sys.input_names)
-    return StateSpace(A, B, C, np.zeros_like(sys.D), names, sys.input_names, sys.output_names)
-
-
-# Low-order fits of the ISO 2631-1 weightings (notes 2.5, within 3 % of the standard 0.5-16 Hz).
-WK_FIT = ([87.72, 1138.0, 11336.0, 5452.0, 5509.0],
-          [1.0, 92.6854, 2549.83, 25969.0, 81057.0, 79783.0])
-WD_FIT = ([12.66, 163.7, 60.04, 12.79], [1.0, 23.77, 236.1, 692.8, 983.4])
-Y_BP_Z, Y_BP_X = 19, 20  # b-pillar acceleration rows of the design model's outputs
-
-
-def _tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Controllable canonical form (A, B, C, D) of a proper SISO transfer function num/den
-    (coefficients highest power first). Local, because importing scipy.signal takes seconds."""
-    den = np.asarray(den, dtype=float)
-    num = np.asarray(num, dtype=float)
-    den, num = den / den[0], num / den[0]
-    n = den.size - 1
-    b = np.concatenate([np.zeros(n + 1 - num.size), num])
-    d = float(b[0])
-    A = np.zeros((n, n))
-    A[0] = -den[1:]
-    A[1:, :-1] = np.eye(n - 1)
-    B = np.zeros(n)
-    B[0] = 1.0
-    C = b[1:] - d * den[1:]
-    return A, B, C, d
-
-
-def _with_iso_filters(sys: StateSpace) -> StateSpace:
-    """Append Wk (b-pillar z'') and Wd (b-pillar x'') filter states and their two outputs.
-
-    Filter f: x_f' = A_f x_f + B_f y_in, y_f = C_f x_f + D_f y_in with y_in = C_in x + D_in u,
-    so the cascade stays linear in (x, x_f) and u (the filter input is a model output)."""
-    A, B, C, D = sys.A, sys.B, sys.C, sys.D
-    blocks = []
-    for row, (num, den) in ((Y_BP_Z, WK_FIT), (Y_BP_X, WD_FIT)):
-        blocks.append((row, *_tf2ss(num, den)))
-    n, m = B.shape
-    nf = sum(b[1].shape[0] for b in blocks)
-    Aa = np.zeros((n + nf, n + nf))
-    Aa[:n, :n] = A
-    Ba = np.vstack([B, np.zeros((nf, m))])
-    Ca = np.vstack([np.hstack([C, np.zeros((C.shape[0], nf))]), np.zeros((2, n + nf))])
-    Da = np.vstack([D, np.zeros((2, m))])
-    i = n
-    for j, (row, Af, Bf, Cf, Df) in enumerate(blocks):
-        k = Af.shape[0]
-        Aa[i:i + k, i:i + k] = Af
-        Aa[i:i + k, :n] = np.outer(Bf, C[row])
-        Ba[i:i + k] = np.outer(Bf, D[row])
-        Ca[C.shape[0] + j, :n] = Df * C[row]
-        Ca[C.shape[0] + j, i:i + k] = Cf
-        Da[C.shape[0] + j] = Df * D[row]
-        i += k
-    names = sys.state_names + tuple(f"iso_{q}" for q in range(nf))
-    return StateSpace(Aa, Ba, Ca, Da, names, sys.input_names,
-                      sys.output_names + ("bpillar_z_wk", "bpillar_x_wd"))
-
-
-def _pad_outputs(sys: StateSpace) -> StateSpace:
-    """Two zero rows in place of the ISO-filtered outputs (iso_filters off)."""
-    z = np.zeros((2, sys.A.shape[0]))
-    return StateSpace(sys.A, sys.B, np.vstack([sys.C, z]), np.vstack([sys.D, z[:, :4] * 0]),
-                      sys.state_names, sys.input_names,
-                      sys.output_names + ("bpillar_z_wk", "bpillar_x_wd"))
-
-
 class MpcFormulation:
     """Start-up precomputation of the condensed MPC (Section 3.1) for one design model."""
 
@@ -342,14 +266,14 @@ class MpcFormulation:
         if tau > 0:
             if st.tau_c > st.ts:
                 raise ValueError("MpcSettings: damper_lag needs tau_c <= ts")
-            sys0, sysp = _with_lag(sys0, tau), _with_lag(sysp, tau)
+            sys0, sysp = with_lag(sys0, tau), with_lag(sysp, tau)
         # road-force input columns (preview, controller/mpc/preview.py): (E, D_r) per system
-        road0 = road_columns(model, sys0, st.iso_filters, _with_iso_filters)
-        roadp = road_columns(model, sysp, st.iso_filters, _with_iso_filters)
+        road0 = road_columns(model, sys0, st.iso_filters, with_iso_filters)
+        roadp = road_columns(model, sysp, st.iso_filters, with_iso_filters)
         if st.iso_filters:
-            sys0, sysp = _with_iso_filters(sys0), _with_iso_filters(sysp)
+            sys0, sysp = with_iso_filters(sys0), with_iso_filters(sysp)
         else:
-            sys0, sysp = _pad_outputs(sys0), _pad_outputs(sysp)
+            sys0, sysp = pad_outputs(sys0), pad_outputs(sysp)
         self.nx = nx = sys0.A.shape[0]  # 22 (+4 damper lag states) (+9 ISO filter states)
         self.n_internal = nx - 22  # states the controller tracks itself (not measured)
         self.n_preview = npv = preview_steps(st)  # road-force blocks of R, 4 each
@@ -589,18 +513,23 @@ class MpcFormulation:
             return U, side
         return self._passive_emulation_loop(x0, u0)
 
-    def _group_margins(self, x0: np.ndarray, U: np.ndarray, frac: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(side, magnitude, lo, hi) of every group at U: side = sign(v_g), magnitude
-        -side f_g, and the overlapped inner region's limits shrunk by frac of its width."""
-        v = self.Mgx @ x0 + self.MgU @ U
-        f = self.Mfx @ x0 + self.MfU @ U
+    def _limits(self, v: np.ndarray, frac: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(side, lo, hi) at velocities v: side = sign(v), the overlapped inner region's
+        magnitude limits (normalised) shrunk by frac of its width on both ends."""
         side = np.where(v >= 0, 1.0, -1.0)
         sv = np.abs(v)
         lo = self._cmin_n * sv - self.settings.overlap
         hi = np.minimum((self._chord_a + self._chord_b * sv[:, None]).min(axis=1), self._cap_n)
         w = frac * (hi - lo)
-        return side, -side * f, lo + w, hi - w
+        return side, lo + w, hi - w
+
+    def _group_margins(self, x0: np.ndarray, U: np.ndarray, frac: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(side, magnitude, lo, hi) of every group at U: side = sign(v_g), magnitude
+        -side f_g and the limits of _limits."""
+        side, lo, hi = self._limits(self.Mgx @ x0 + self.MgU @ U, frac)
+        return side, -side * (self.Mfx @ x0 + self.MfU @ U), lo, hi
 
     def _passive_emulation_force(self, x0: np.ndarray, u0: np.ndarray
                                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -622,14 +551,8 @@ class MpcFormulation:
             Gf, Gv = self.MfU[g, cols], self.MgU[g, cols]
             bp = self.b_pass_n
             u_k = np.linalg.solve(Gf + bp[:, None] * Gv, -(fb + bp * vb))
-            v = vb + Gv @ u_k
-            sd = np.where(v >= 0, 1.0, -1.0)
-            sv = np.abs(v)
-            lo_k = self._cmin_n * sv - self.settings.overlap
-            hi_k = np.minimum((self._chord_a + self._chord_b * sv[:, None]).min(axis=1),
-                              self._cap_n)
-            w = 0.05 * (hi_k - lo_k)
-            target = -sd * np.clip(-sd * (fb + Gf @ u_k), lo_k + w, hi_k - w)
+            sd, lo_k, hi_k = self._limits(vb + Gv @ u_k, 0.05)
+            target = -sd * np.clip(-sd * (fb + Gf @ u_k), lo_k, hi_k)
             U[cols] = np.linalg.solve(Gf, target - fb)
         side, _, _, _ = self._group_margins(x0, U, 0.0)
         return U, side

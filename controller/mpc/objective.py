@@ -23,15 +23,8 @@ import numpy as np
 import scipy.linalg
 
 from controller.design_model import build_design_model
-from controller.mpc.formulation import (
-    TUNED_WEIGHTS,
-    WD_FIT,
-    WK_FIT,
-    Y_BP_X,
-    Y_BP_Z,
-    Weights,
-    _tf2ss,
-)
+from controller.mpc.augment import WD_FIT, WK_FIT, Y_BP_X, Y_BP_Z, tf2ss
+from controller.mpc.formulation import TUNED_WEIGHTS, Weights
 from plant.params import TruckParams, load_params
 
 
@@ -47,7 +40,7 @@ def iso_terms(states: np.ndarray, forces: np.ndarray, ts: float, weights: Weight
                         (Y_BP_X, WD_FIT, weights.bpillar_x_wd)):
         if w == 0:
             continue
-        A, B, C, D = _tf2ss(*fit)
+        A, B, C, D = tf2ss(*fit)
         n = A.shape[0]
         aug = np.zeros((n + 1, n + 1))
         aug[:n, :n], aug[:n, n] = A, B

@@ -128,10 +128,11 @@ class RoadMap:
         tau = np.concatenate([[0.5 * st.tau_c], st.tau_c + (np.arange(f.n_preview) + 0.5) * st.ts])
         v = self.v
         s = self.s + v * tau[:, None] - offsets[None, :]  # (Np+1, 4)
-        tr = np.broadcast_to(TRACK_OF_TYRE, s.shape)
-        r = _hold_fill(self.heights(s, tr))
-        r_ahead = _hold_fill(self.heights(s + 0.5 * slope_ds, tr))
-        r_back = _hold_fill(self.heights(s - 0.5 * slope_ds, tr))
+        n = s.shape[0]
+        shifts = np.array([0.0, 0.5 * slope_ds, -0.5 * slope_ds])[:, None, None]
+        pts = (s[None] + shifts).reshape(3 * n, 4)  # here, ahead, behind: one map lookup
+        h = self.heights(pts, np.broadcast_to(TRACK_OF_TYRE, pts.shape))
+        r, r_ahead, r_back = (_hold_fill(h[i * n:(i + 1) * n]) for i in range(3))
         rate = v * (r_ahead - r_back) / slope_ds
         return ((k_t * r + c_t * rate) / f.u_max).ravel()
 

@@ -23,7 +23,8 @@ def test_a_fresh_process_is_limited_to_one_thread_per_pool():
         "print(before, n, blas_threads())")
     before, pools, threads = map(int, got.split())
     assert pools >= 1 and threads == 1  # numpy's OpenBLAS is loaded and limited
-    assert before == min(os.cpu_count() or 1, before) and (before > 1 or os.cpu_count() == 1)
+    if len(os.sched_getaffinity(0)) > 1:  # OpenBLAS starts with a thread per core
+        assert before > 1
 
 
 def test_the_loop_setup_limits_it():

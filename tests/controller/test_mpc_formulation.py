@@ -163,15 +163,15 @@ def test_iso_filter_outputs_are_the_weighted_bpillar_accelerations():
     and x'' outputs (checked at a few frequencies against the fits' polynomials), and the
     weighting peaks where ISO 2631 Wk does (4-8 Hz, ~1) and is ~0.5 at 1 Hz."""
     from controller.design_model import StateSpace
-    from controller.mpc.formulation import WD_FIT, WK_FIT
+    from controller.mpc.augment import WD_FIT, WK_FIT
 
     f = MpcFormulation(build_design_model(PARAMS), REGION,
                        MpcSettings(nu=2, ny=10, damper_lag=False, iso_filters=True))
     # rebuild the continuous augmented system from the discrete one's source
-    from controller.mpc.formulation import _with_iso_filters
+    from controller.mpc.augment import with_iso_filters
 
     sys0 = f.model.normalised(0.0)
-    aug = _with_iso_filters(StateSpace(sys0.A, sys0.B, sys0.C, sys0.D, sys0.state_names,
+    aug = with_iso_filters(StateSpace(sys0.A, sys0.B, sys0.C, sys0.D, sys0.state_names,
                                        sys0.input_names, sys0.output_names))
     freqs = np.array([1.0, 4.0, 8.0])
     H = aug.frequency_response(freqs)

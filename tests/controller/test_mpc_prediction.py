@@ -134,7 +134,7 @@ def test_iso_terms_match_an_independent_filter_simulation():
     accelerations equals scipy.signal's ZOH discretisation and dlsim of the same fits."""
     import scipy.signal
 
-    from controller.mpc.formulation import WD_FIT, WK_FIT, Y_BP_X, Y_BP_Z
+    from controller.mpc.augment import WD_FIT, WK_FIT, Y_BP_X, Y_BP_Z
     from controller.mpc.objective import iso_terms
 
     ts = 0.005
