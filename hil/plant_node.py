@@ -100,6 +100,7 @@ from typing import Any
 import can
 import numpy as np
 
+from controller.ring import Ring
 from dbc import database as dbm
 from dbc.codec import (
     SEQ_MODULUS,
@@ -143,6 +144,8 @@ HOW = ("on_time", "late", "hold", "failsafe", "startup", "requested")
 PLANT_RECEIVE_IDS = ((dbm.ID_COMMAND, True),)
 # In-order answers kept for the after-the-fact re-attribution of an aliased tail (320 ms).
 REALIAS_CHAIN = 64
+# Cycles kept by the node's timing rings (busy, busy_cpu, send_lateness): 2^18, 22 min.
+TIMING_RING = 1 << 18
 
 
 class NodeConfigError(ValueError):
@@ -252,33 +255,6 @@ def _state_of(rec: CommandRecord) -> int:
     return rec.state_n
 
 
-class Ring:
-    """Fixed-size float ring (the newest ``size`` samples): bounded memory on long runs."""
-
-    def __init__(self, size: int = 1 << 18) -> None:
-        self._a = np.zeros(size)
-        self._a.fill(0.0)  # touch the pages now: RSS does not creep while the ring fills
-        self._n = 0
-
-    def append(self, value: float) -> None:
-        self._a[self._n % self._a.size] = value
-        self._n += 1
-
-    def __len__(self) -> int:
-        return min(self._n, self._a.size)
-
-    def values(self) -> np.ndarray:
-        """The kept samples, oldest first."""
-        if self._n <= self._a.size:
-            return self._a[:self._n].copy()
-        i = self._n % self._a.size
-        return np.concatenate([self._a[i:], self._a[:i]])
-
-    def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        v = self.values()
-        return v if dtype is None else v.astype(dtype)
-
-
 def _steps(value: float, dt: float, what: str) -> int:
     n = int(round(value / dt))
     if abs(n * dt - value) > 1e-9 * max(1.0, value):
@@ -373,12 +349,13 @@ class PlantNode:
         self.other_frames = 0
         self.waits = 0.0  # lockstep: wall s spent waiting for commands
         # wall s of work per control cycle (integration since the previous instant + this
-        # instant's bus work, waiting excluded): what the node needs of the period Ts; rings
-        # of the newest 2^18 cycles (22 min), so a long run keeps bounded memory
-        self.busy = Ring()
-        self.busy_cpu = Ring()  # the same in CPU time of the node's thread (no preemption)
-        self.send_lateness = Ring()  # realtime: s from an instant's deadline to its state
-        # on the bus (the jitter of the state stream the controller sees)
+        # instant's bus work, waiting excluded): what the node needs of the period Ts; the
+        # same in CPU time of the node's thread (no preemption); realtime: s from an instant's
+        # deadline to its state on the bus (the jitter of the state stream the controller
+        # sees). Rings of the newest TIMING_RING cycles: a long run keeps bounded memory.
+        self.busy = Ring(TIMING_RING)
+        self.busy_cpu = Ring(TIMING_RING)
+        self.send_lateness = Ring(TIMING_RING)
         self._t_exit: float | None = None
         self._c_exit = 0.0
         self._setup_sensors(sensors, sensor_faults)
