@@ -28,6 +28,14 @@ def percentiles_ms(values_s: Sequence[float] | np.ndarray) -> dict[str, float | 
     return percentiles(values_s, 1e3)
 
 
+def unit_stats(values: Sequence[float] | np.ndarray, unit: str,
+               scale: float = 1.0) -> dict[str, float | int | None]:
+    """``percentiles`` of ``values`` times ``scale`` with ``unit`` in every key but ``n``
+    ({n, p50_<unit>, p99_<unit>, p999_<unit>, max_<unit>}): the benches' schema, e.g.
+    ``unit_stats(seconds, "ms", 1e3)`` is the daemon's."""
+    return {k if k == "n" else f"{k}_{unit}": v for k, v in percentiles(values, scale).items()}
+
+
 def binned_percentiles(counts: np.ndarray, step: float, n: int, vmax: float,
                        scale: float = 1.0) -> dict[str, float | int | None]:
     """``percentiles`` of ``n`` samples held as counts in bins of width ``step`` (bin i holds

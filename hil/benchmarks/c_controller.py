@@ -19,6 +19,7 @@ import tempfile
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +28,7 @@ from controller.codegen.ctypes_controller import CController
 from controller.codegen.emitter import emit
 from controller.codegen.export import export_controller
 from controller.mpc.controller import MpcController
+from hil.stats import unit_stats
 from plant.params import load_params
 from plant.state import Measurement
 
@@ -41,10 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="flat-road settling before the road starts, s (default 5)")
 
 
-def _summary(times) -> dict[str, float]:
+def _summary(times) -> dict[str, Any]:
+    """The percentile schema (hil.stats.unit_stats, ms) of per-cycle times in s, with the mean
+    and the cycle count."""
     ms = np.asarray(times, dtype=float) * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max()), "mean_ms": float(ms.mean()), "cycles": int(ms.size)}
+    return {**unit_stats(times, "ms", 1e3), "mean_ms": float(ms.mean()), "cycles": int(ms.size)}
 
 
 class _Pair:

@@ -20,6 +20,7 @@ from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperCommand
 from dbc.receiver import StateReceiver
 from dbc.traffic import simulated_state
+from hil.stats import unit_stats
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,8 +37,7 @@ def _time(fn, n: int) -> dict:
         fn()
         t[i] = clock() - t0
     us = t / 1e3
-    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)),
-            "max_us": float(us.max()), "n": n}
+    return unit_stats(us, "us")
 
 
 def run(args: argparse.Namespace) -> dict:

@@ -29,6 +29,7 @@ import platform
 import subprocess
 import time
 from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,7 @@ from controller.mpc.controller import MpcController
 from controller.mpc.osqp_solver import OsqpSolver
 from controller.mpc.reference import ReferenceFormulation, reference_controller
 from controller.registry import make_controller
+from hil.stats import unit_stats
 from plant.params import TruckParams, load_params
 from plant.state import Measurement
 
@@ -171,10 +173,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="road seed")
 
 
-def _summary(times: np.ndarray) -> dict[str, float]:
+def _summary(times: np.ndarray) -> dict[str, Any]:
+    """The percentile schema (hil.stats.unit_stats, ms) of per-cycle times in s, with the mean
+    and the cycle count."""
     ms = np.asarray(times) * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "max_ms": float(ms.max()), "mean_ms": float(ms.mean()), "cycles": int(ms.size)}
+    return {**unit_stats(times, "ms", 1e3), "mean_ms": float(ms.mean()), "cycles": int(ms.size)}
 
 
 def _lock_key(fast_name: str, base_name: str) -> str:

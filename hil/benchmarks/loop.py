@@ -32,6 +32,7 @@ import time
 import can
 import numpy as np
 
+from controller.daemon.metrics import percentiles
 from hil.sched import try_sched_fifo
 
 _channels = itertools.count()
@@ -286,13 +287,8 @@ def _transport(source: str, interface: str, backend: str, cpus) -> dict:
 
 
 def _pct(x) -> dict:
-    x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return {"n": 0}
-    p = np.percentile(x, [50, 99, 99.9]) * 1e3
-    return {"n": int(x.size), "p50_ms": float(p[0]), "p99_ms": float(p[1]),
-            "p999_ms": float(p[2]), "max_ms": float(x.max() * 1e3)}
+    """The daemon's percentile schema (ms) of times in s; {"n": 0} when empty."""
+    return percentiles(x)
 
 
 def run_case(controller: str, fifo: bool, seconds: float, priority: int, interface: str,

@@ -22,6 +22,7 @@ import numpy as np
 
 from controller.simple import PassiveController
 from hil.offline import run_closed_loop
+from hil.stats import percentiles
 from plant.params import load_params
 from plant.scenarios import build_scenario
 from plant.truck import DT, TruckPlant
@@ -37,9 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _stats(x: list[float]) -> dict:
-    a = np.asarray(x)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "n": int(a.size)}
+    """The percentile schema (hil.stats.percentiles) in the unit of ``x``."""
+    return percentiles(x)
 
 
 def run(args: argparse.Namespace) -> dict:

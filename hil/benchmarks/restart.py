@@ -20,10 +20,9 @@ import os
 import platform
 import time
 
-import numpy as np
-
 from controller.daemon.worker import SolverWorker, WorkerSpec
 from hil.soak import children, is_forkserver
+from hil.stats import unit_stats
 
 METHODS = ("spawn", "forkserver")
 
@@ -82,9 +81,8 @@ def one_round(method: str, controller: str, restarts: int) -> dict:
 
 
 def _stats(x: list[float]) -> dict:
-    a = np.asarray(x, dtype=float)
-    return {"n": int(a.size), "p50_s": float(np.percentile(a, 50)),
-            "p99_s": float(np.percentile(a, 99)), "max_s": float(a.max())}
+    """The percentile schema (hil.stats.unit_stats) of times in s."""
+    return unit_stats(x, "s")
 
 
 def run(args: argparse.Namespace) -> dict:
