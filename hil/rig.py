@@ -18,6 +18,7 @@ from typing import Any
 
 import can
 
+from controller.realtime import PLANT_PRIORITY, RECORDER_PRIORITY
 from hil.sched import sched_fifo_while
 
 
@@ -152,9 +153,11 @@ class RigRun:
 
 
 ANSWER_WAIT_S = 0.003  # s the demo's plant node waits for a state's answer (NodeConfig)
-RECORDER_RT_PRIORITY = 40  # realtime: the demo's recorder thread, below the daemon (49-50)
-PLANT_RT_PRIORITY = 60  # realtime: the plant node's thread, above the daemon loop (50) and
-# its solver (49), as in `truck-hil soak --rt`: the emulated truck keeps real time first
+# realtime (controller.realtime's ladder): the demo's recorder thread below the daemon; the
+# plant node's thread above the daemon loop and its solver, as in `truck-hil soak --rt`: the
+# emulated truck keeps real time first
+RECORDER_RT_PRIORITY = RECORDER_PRIORITY
+PLANT_RT_PRIORITY = PLANT_PRIORITY
 
 
 def run_rig(params, excitation, *, interface: str = "virtual", channel: str | None = None,
@@ -164,7 +167,8 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
             realtime: bool = False) -> RigRun:
     """Run plant node + daemon (+ recorder) on one channel. ``kill_at``: wall s after the plant
     starts at which the daemon is killed (simulated SIGKILL). ``realtime``: SCHED_FIFO where
-    permitted, as the daemon has it (its loop 50, its solver process 49), the plant node's
+    permitted, as the daemon has it (its loop and its solver process: controller.realtime's
+    LOOP_PRIORITY, SOLVER_PRIORITY), the plant node's
     thread above them (:data:`PLANT_RT_PRIORITY`; restored after the run) and the recorder's
     thread below (:data:`RECORDER_RT_PRIORITY`: it shares the GIL with both).
     ``RigRun.extra["realtime"]`` says what was granted.

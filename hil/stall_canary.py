@@ -1,7 +1,8 @@
 """A machine-stall canary: tells a stall of the whole machine from a slow controller.
 
-A tiny process at the top SCHED_FIFO priority (80: above the rig's tasks and the softirq
-threads at 70 that ``truck-hil vcan-run`` sets up in UML) wakes every ``period`` on an absolute
+A tiny process at the top SCHED_FIFO priority (``STALL_CANARY_PRIORITY`` of the ladder in
+:mod:`controller.realtime`: above the rig's tasks and the softirq threads that ``truck-hil
+vcan-run`` sets up in UML) wakes every ``period`` on an absolute
 schedule and records how late each wake-up was. It needs almost no CPU, so on a healthy machine
 it is never late by more than a scheduler tick; if it is late by milliseconds, nothing below it
 could run either: the machine (a User-Mode Linux guest that its host did not run, a VM whose
@@ -9,7 +10,7 @@ vCPU was stolen) stopped. The rig's timing checks use it to name the cause of a 
 timing bound missed while the canary saw the machine stop is the machine's; missed while it did
 not, the rig's own (a real failure).
 
-    python -m hil.stall_canary OUT.json [--period 0.002] [--priority 80]
+    python -m hil.stall_canary OUT.json [--period 0.002] [--priority N]
 
 runs until SIGTERM / SIGINT, then writes its report to OUT.json (``StallCanary`` does this for
 a ``with`` block). Lateness is wall time on CLOCK_MONOTONIC, reported in ms.
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -27,9 +27,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from controller.realtime import STALL_CANARY_PRIORITY, set_fifo
+
 PERIOD_S = 0.001  # s between wake-ups: a stop of the machine longer than this is seen; two
 # syscalls each, ~2 % of UML's one CPU pinned on its host CPU (11 us each, hil/uml_host.py)
-PRIORITY = 80  # SCHED_FIFO, above the rig (<= 60) and the softirq threads (70)
+PRIORITY = STALL_CANARY_PRIORITY  # SCHED_FIFO, above the rig and the softirq threads
 REPORT_LATE_S = 0.0005  # s: wake-ups later than this are listed (time, lateness); UML's own
 # wake-up lateness on a quiet host is p99 0.25 ms, max 0.4 ms
 MAX_LISTED = 50000
@@ -47,11 +49,7 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - runs as it
     stop = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.append(1))
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.priority))
-        fifo = True
-    except (OSError, AttributeError):
-        fifo = False
+    fifo = set_fifo(a.priority) is None
     t0 = time.monotonic()
     wall0 = time.time() - t0
     t_next = t0 + a.period

@@ -24,9 +24,10 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from controller.realtime import UML_HOST_PRIORITY
 from hil.sched import fifo_permitted, try_sched_fifo
 
-HOST_RT_PRIORITY = 10  # host SCHED_FIFO of the UML processes (0 = SCHED_OTHER)
+HOST_RT_PRIORITY = UML_HOST_PRIORITY  # host SCHED_FIFO of the UML processes (0 = SCHED_OTHER)
 RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
 RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
 

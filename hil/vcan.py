@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, BinaryIO
 
+from controller import realtime
 from hil import uml_host, uml_shim
 
 EXIT_RUNNER_ERROR = 125
@@ -48,7 +49,7 @@ RUNNER_ENV = "TRUCK_HIL_VCAN_RUNNER"
 VCANS_ENV = "TRUCK_HIL_VCANS"
 UML_BINARY_ENV = "TRUCK_HIL_UML"
 UML_BINARY_DEFAULT = "/usr/bin/linux.uml"
-SOFTIRQ_PRIORITY = 70  # SCHED_FIFO of the UML guest's ksoftirqd (above the rig's 60 / 50 / 49)
+SOFTIRQ_PRIORITY = realtime.SOFTIRQ_PRIORITY  # SCHED_FIFO of the UML guest's ksoftirqd
 UML_MODULES_ROOT = Path("/usr/lib/uml/modules")
 UML_PACKAGES = "user-mode-linux kmod iproute2"
 
@@ -428,7 +429,7 @@ def _init_script(d: Path, moddir: Path, vcans: Sequence[str], cwd: str, command:
                  rt_throttle: bool = False, softirq_priority: int = SOFTIRQ_PRIORITY):
     q = shlex.quote
     # ksoftirqd delivers the vcan frames whenever softirqs are deferred to it; at SCHED_OTHER
-    # it waits behind every SCHED_FIFO task (plant 60, daemon 50, solver 49), and a frame
+    # it waits behind every SCHED_FIFO task (plant, daemon, solver), and a frame
     # stamped on time by the sender reaches the daemon's socket late. Measured in a 60 s
     # soak (2026-12-13): ksoftirqd/0 ran 1 181 times and waited 1.15 s on the run queue in
     # all, ~1 ms per run. Above the rig's priorities it delivers at once (a real-time

@@ -29,6 +29,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from controller.realtime import PLANT_PRIORITY
 from hil.rig import ANSWER_WAIT_S, demo_ok, run_rig, timing_from, unanswered_skips
 
 DEFAULT_CONTROLLER = "mpc"
@@ -209,8 +210,8 @@ def _warn_timing(args: argparse.Namespace, run: Any) -> None:
     rt = run.extra["realtime"]
     if rt["asked"] and not (rt["plant_sched_fifo"] and rt["daemon_sched_fifo"]):
         print("truck-hil demo: SCHED_FIFO was not permitted (needs root, CAP_SYS_NICE or an "
-              "RLIMIT_RTPRIO, e.g. `ulimit -r 60`): plant and daemon ran at normal priority, "
-              "so other load on this machine shows in their timing", file=sys.stderr)
+              f"RLIMIT_RTPRIO, e.g. `ulimit -r {PLANT_PRIORITY}`): plant and daemon ran at normal "
+              "priority, so other load on this machine shows in their timing", file=sys.stderr)
     overruns = run.node.summary.get("overruns") or 0
     if args.clock == "realtime" and overruns > 0.05 * max(run.node.states_sent, 1):
         print(f"truck-hil demo: warning: the plant node was late on {overruns} of "

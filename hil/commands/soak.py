@@ -33,6 +33,8 @@ import argparse
 import json
 import sys
 
+from controller.realtime import LOOP_PRIORITY, PLANT_PRIORITY, SOLVER_PRIORITY
+
 
 def _main(args: argparse.Namespace) -> int:
     from dbc.bus import BusConfigError
@@ -121,11 +123,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--segment", type=float, default=30.0, help="s of road per plant segment")
     p.add_argument("--seed", type=int, default=0, help="road seed")
     p.add_argument("--rt", action="store_true",
-                   help="SCHED_FIFO for the daemon loop (50, its solver 49) and the plant "
-                        "(--plant-rt-priority) where permitted")
-    p.add_argument("--plant-rt-priority", type=int, default=60,
-                   help="with --rt: the plant's SCHED_FIFO priority (default 60: above the "
-                        "daemon, so the emulated truck keeps real time first)")
+                   help=f"SCHED_FIFO for the daemon loop ({LOOP_PRIORITY}, its solver "
+                        f"{SOLVER_PRIORITY}) and the plant (--plant-rt-priority) where permitted")
+    p.add_argument("--plant-rt-priority", type=int, default=PLANT_PRIORITY,
+                   help=f"with --rt: the plant's SCHED_FIFO priority (default {PLANT_PRIORITY}: "
+                        "above the daemon, so the emulated truck keeps real time first)")
     p.add_argument("--plant-answer-wait-ms", type=float, default=3.0,
                    help="the plant waits up to this long for each state's answer before "
                         "integrating on (yields the CPU to the controller; default 3, 0 = no)")

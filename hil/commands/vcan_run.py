@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hil import uml_host, vcan
+from controller.realtime import SOFTIRQ_PRIORITY, UML_HOST_PRIORITY
+from hil import vcan
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,9 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--softirq-priority",
         type=int,
-        default=vcan.SOFTIRQ_PRIORITY,
+        default=SOFTIRQ_PRIORITY,
         help=f"SCHED_FIFO priority of ksoftirqd inside UML, which delivers the vcan frames "
-        f"(default {vcan.SOFTIRQ_PRIORITY}, above the rig's real-time tasks; 0: leave it at "
+        f"(default {SOFTIRQ_PRIORITY}, above the rig's real-time tasks; 0: leave it at "
         "SCHED_OTHER)",
     )
     p.add_argument(
@@ -66,8 +67,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--host-rt-priority",
         type=int,
-        default=uml_host.HOST_RT_PRIORITY,
-        help=f"host SCHED_FIFO priority of the UML guest (default {uml_host.HOST_RT_PRIORITY}, "
+        default=UML_HOST_PRIORITY,
+        help=f"host SCHED_FIFO priority of the UML guest (default {UML_HOST_PRIORITY}, "
         "where permitted and bounded: pinned to one of several CPUs, or the host's real-time "
         "throttling on; 0: SCHED_OTHER)",
     )

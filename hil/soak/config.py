@@ -8,9 +8,11 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+from controller.realtime import FAULTS_PRIORITY, PLANT_PRIORITY
+
 EXIT_OK, EXIT_VIOLATION, EXIT_INPUT, EXIT_BUS, EXIT_PROCESS = 0, 1, 2, 3, 4
 ESTIMATORS = ("none", "kalman")  # --estimator: the daemon's estimation.estimator
-FAULTS_RT_PRIORITY = 55  # --rt: the fault proxy is the wire: above the daemon (50), below the plant
+FAULTS_RT_PRIORITY = FAULTS_PRIORITY  # --rt: the fault proxy's SCHED_FIFO (controller.realtime)
 SEGMENT_S = 30.0  # s of road per plant segment
 FADE_OUT_S = 0.5  # s raised-cosine fade-out at the end of each segment
 N_ROADS = 3  # distinct random-road segments, cycled
@@ -58,7 +60,7 @@ class SoakConfig:
     segment: float = SEGMENT_S
     seed: int = 0
     rt: bool = False
-    plant_rt_priority: int = 60  # with rt: the plant above the daemon loop (50) and solver (49)
+    plant_rt_priority: int = PLANT_PRIORITY  # with rt: the plant above the daemon loop and solver
     plant_answer_wait: float | None = PLANT_ANSWER_WAIT_S  # s: the plant yields this long for
     # each state's answer before integrating on (None: it does not wait)
     command_timeout_cycles: int = 2
