@@ -19,6 +19,7 @@ from typing import Any
 import can
 
 from controller.realtime import PLANT_PRIORITY, RECORDER_PRIORITY
+from dbc.sequence import ALIAS_CYCLES
 from hil.sched import sched_fifo_while
 
 
@@ -191,9 +192,10 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
     if clock == "realtime":
         # Plant node, daemon loop and recorder share one process and its GIL here, so the loop
         # can pick a state up several ms late on a loaded machine. Answer states up to 45 ms
-        # old (as the soak does; + the 4 ms deadline stays below the 70 ms at which the 4-bit
-        # state_seq would alias): the damper ECU applies a late answer at its next instant or
-        # holds, instead of the daemon leaving the cycle unanswered (timing.max_state_age).
+        # old (as the soak does; + the 4 ms deadline stays below ALIAS_CYCLES periods, where
+        # the 4-bit state_seq would alias): the damper ECU applies a late answer at its next
+        # instant or holds, instead of the daemon leaving the cycle unanswered
+        # (timing.max_state_age).
         overrides.setdefault("timing", {}).setdefault("max_state_age", 0.045)
     if clock == "lockstep":
         # Simulated time runs faster than the wall clock: the daemon's arrival-interval checks
@@ -244,9 +246,7 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
             plant_bus.shutdown()
     # In lockstep the plant sends no new state before the answer (or lockstep_wait), so the
     # newest state of a sequence is always the one answered, however long the answer took;
-    # in real time the daemon's 14-period age guarantee (hil.audit's default window).
-    from hil.audit import ALIAS_CYCLES
-
+    # in real time the daemon's age guarantee (dbc.sequence.ALIAS_CYCLES, the audit's default).
     max_age = ALIAS_CYCLES * cfg.period if clock == "realtime" else 2.0 * cfg.lockstep_wait
     audit = audit_messages(messages, PassivityRegion.from_params(params.dampers),
                            max_age=max_age)

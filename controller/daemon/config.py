@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from dbc.sequence import ALIAS_CYCLES
 from plant.params.yaml_file import read_yaml
 
 # Controllers whose solve either releases the GIL (mpc-c: one ctypes call into the generated C
@@ -350,12 +351,13 @@ def _cross_check(cfg: DaemonConfig) -> None:
     if t.deadline_margin >= t.deadline:
         raise ConfigError(f"{s}: timing.deadline_margin must be less than timing.deadline")
     age = t.state_age_limit
-    if age + t.deadline >= 14 * t.period and not cfg.testing.lockstep_plant:
+    if age + t.deadline >= ALIAS_CYCLES * t.period and not cfg.testing.lockstep_plant:
         raise ConfigError(
-            f"{s}: timing.max_state_age ({age:g} s) + timing.deadline must stay below 14 "
-            f"periods ({14 * t.period:g} s): an answer to an older state could carry the "
-            f"4-bit state_seq of a newer one (docs/dbc.md, sequence numbers); only a lockstep "
-            f"plant (testing.lockstep_plant) makes older answers unambiguous")
+            f"{s}: timing.max_state_age ({age:g} s) + timing.deadline must stay below "
+            f"{ALIAS_CYCLES} periods ({ALIAS_CYCLES * t.period:g} s): an answer to an older "
+            f"state could carry the 4-bit state_seq of a newer one (docs/dbc.md, sequence "
+            f"numbers); only a lockstep plant (testing.lockstep_plant) makes older answers "
+            f"unambiguous")
     _check_offline_only(s, cfg.controller.name)
     if cfg.estimation.estimator == "kalman":
         _check_sensors(cfg)

@@ -45,8 +45,9 @@ from hil.soak.verdict import (
 # (not woken for DamperStatus), and states are answered up to 45 ms (9 cycles) after arrival
 # (older than the 4 ms deadline: at once, with the passive deadline-miss fallback) instead of
 # being skipped from 4 ms on: on a machine that stalls the rig for a few cycles (User-Mode
-# Linux on a shared host) every state is still answered, and 9 cycles stay below both the
-# plant's 10-cycle match window and the 15-cycle limit where the 4-bit sequence aliases.
+# Linux on a shared host) every state is still answered, and 9 cycles + the deadline stay
+# below the ALIAS_CYCLES match window of the plant and the audit (dbc/sequence.py), beyond
+# which the 4-bit sequence aliases.
 DAEMON_SOCKETCAN_YAML = "bus:\n  filter_pgns: true\ntiming:\n  max_state_age: 0.045\n"
 # glibc malloc: no heap trimming and no mmap for mid-sized arrays, so a process does not hand
 # pages back and fault them in again every cycle (a page fault is dear inside UML).

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from dbc.sequence import ALIAS_CYCLES
 from hil.soak.config import MAX_SLIP_FRACTION
 
 
@@ -89,21 +90,22 @@ def unanswered_stalls(audit: dict[str, Any], daemon: dict[str, Any],
 
 
 def alias_check(daemon: dict[str, Any], period: float = 0.005) -> dict[str, Any]:
-    """The log audit attributes an answer to the newest state of its 4-bit sequence, relying
-    on the daemon never sending one 14 periods or more after its state arrived. The daemon
-    enforces that with an age check right before each send (no answer 13 periods old or more
-    is sent): ``answer_age_max_ms`` in its summary, the oldest answer at that check, is the
-    basis. ``daemon_latency_max_ms`` (arrival to the return of the send, its own clock) is
-    reported beside it: a stall inside or after the send call inflates it without the frame
-    being late on the bus (the bus latency is the audit's). An answer that did alias would
-    also show in the audit as ambiguous, out of order or duplicated (the verdict checks
-    those). Daemons without the key: the latency maximum is the basis."""
+    """The log audit attributes an answer to the newest state of its 4-bit sequence, relying on
+    the daemon never sending one :data:`ALIAS_CYCLES` periods or more after its state arrived
+    (dbc/sequence.py). The daemon enforces that with an age check right before each send (no
+    answer ``ANSWER_CYCLES`` periods old or more is sent): ``answer_age_max_ms`` in its summary,
+    the oldest answer at that check, is the basis. ``daemon_latency_max_ms`` (arrival to the
+    return of the send, its own clock) is reported beside it: a stall inside or after the send
+    call inflates it without the frame being late on the bus (the bus latency is the audit's).
+    An answer that did alias would also show in the audit as ambiguous, out of order or
+    duplicated (the verdict checks those). Daemons without the key: the latency maximum is the
+    basis."""
     d = daemon or {}
     mx = (d.get("latency") or {}).get("max_ms")
     age = d.get("answer_age_max_ms")
     basis = "answer_age_max_ms" if age is not None else "daemon_latency_max_ms"
     value = age if age is not None else mx
-    limit = 14 * period * 1e3
+    limit = ALIAS_CYCLES * period * 1e3
     return {"daemon_latency_max_ms": mx, "answer_age_max_ms": age, "basis": basis,
             "limit_ms": limit, "ok": None if value is None else bool(value < limit)}
 
