@@ -513,8 +513,8 @@ def test_sent_state_table_stays_bounded_when_states_are_skipped():
         for n in range(0, 6000, 3):
             node._send_state(n, 0, s)
         assert max(node._sent) == 5997
-        assert len(node._sent) <= node._keep_sent // 3 + 1
-        assert min(node._sent) > 5997 - node._keep_sent
+        assert len(node._sent) <= node.matcher.keep_sent // 3 + 1
+        assert min(node._sent) > 5997 - node.matcher.keep_sent
     finally:
         bus.shutdown()
 
@@ -593,7 +593,7 @@ def test_matcher_reattributes_the_tail_that_an_in_order_answer_shows_too_new(mat
         assert r.margin is None and r.v_state is None
     node = matcher.node
     assert node.realiased == 4 and node.realiased_applied == 0
-    assert not {55, 56, 57, 58} & set(node._answers) and node._last_answered == 45
+    assert not {55, 56, 57, 58} & set(node._answers) and node.matcher.last_answered == 45
     later = [matcher.answer(n, max(n * ts + 0.002, 0.2916 + 1e-4 * (n - 46)))
              for n in range(46, 70)]
     assert [r.state_n for r in later] == list(range(46, 70))  # 55..58: no duplicates
@@ -616,7 +616,7 @@ def test_matcher_keeps_out_of_order_what_no_alias_explains(matcher):
     dup = matcher.answer(45, 50 * ts + 0.003)
     assert dup.duplicate and dup.state_n == 45
     node = matcher.node
-    assert node.realiased == 0 and node._last_answered == 50
+    assert node.realiased == 0 and node.matcher.last_answered == 50
     assert all(r.state_n == n for r, n in zip(node.records[47:50], (48, 49, 50), strict=True))
 
 

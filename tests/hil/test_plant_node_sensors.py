@@ -37,7 +37,7 @@ class RecordingNode(PlantNode):
         super().__init__(*args, **kw)
 
     def on_sample(self, k, s):
-        if self._pushed != k:
+        if self.sensor_out.pushed != k:
             self.samples.append((k, s.copy()))
         super().on_sample(k, s)
 

@@ -1,0 +1,125 @@
+"""The plant node's sensor frames (``NodeConfig.outputs == "sensors"``): the sensor model
+(plant/sensors) fed with the true sensor quantities at every plant integration point
+(``SensorStream``), one frame of readings per control instant with noise and biases from
+``sensor_seed``, the sensor faults of a schedule (hil.faults SensorFaults: stuck, dropout,
+frame drop, out of range, offset) applied to the readings, and the sensor frames of the DBC
+(dbc/sensors.py: SensorHeights, SensorAxleAccel, SensorChassisAccel and ACCS every cycle with
+the cycle's sequence number as their counter, CCVS1 before them whenever the speed sensor has a
+new sample, every 100 ms, with its own counter). Readings outside the wire's range are clipped
+(counted); NaN (a reading not available) stays NaN."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import can
+import numpy as np
+
+from dbc import database as dbm
+from dbc.codec import SEQ_MODULUS, Codec
+from dbc.sensors import SensorCodec
+from hil.faults import SENSOR_FAULTS, Fault, FaultConfigError, SensorFaults
+from hil.plant_config import NodeConfig, NodeConfigError
+from plant.excitation import Excitation
+from plant.sensors.model import (
+    CHANNELS,
+    SPEED,
+    SensorModel,
+    SensorStream,
+    SignalRows,
+    true_signals,
+)
+from plant.sensors.params import SensorParams, load_sensors
+from plant.truck import TruckPlant
+
+
+def check_state_outputs(sensors: SensorParams | None, faults: Sequence[Fault]) -> None:
+    """outputs "state": a sensor set or sensor faults are a configuration error."""
+    if sensors is not None or any(f.kind in SENSOR_FAULTS for f in faults):
+        raise NodeConfigError("a sensor set and sensor faults need outputs 'sensors'")
+
+
+class SensorFrames:
+    """The sensor model, its stream, the frames' codec and the faults (module docstring)."""
+
+    def __init__(self, cfg: NodeConfig, plant: TruckPlant, exc: Excitation, codec: Codec,
+                 sensors: SensorParams | None, faults: Sequence[Fault]) -> None:
+        self.plant = plant
+        self.frames_sent = 0
+        self.speed_frames_sent = 0
+        self.frames_dropped = 0
+        self.readings_clipped = 0
+        self.pushes_at_instant = 0  # instants a driver reached without on_sample
+        self.readings: list[np.ndarray] = []  # the readings as sent, one row per cycle
+        self._speed_counter = -1
+        self.pushed = -1  # the plant sample the stream was fed last
+        sp = sensors if sensors is not None else load_sensors()
+        self.model = model = SensorModel.from_params(sp)
+        where = sp.source_file or "sensors"
+        if abs(model.frame_period - cfg.period) > 1e-12:
+            raise NodeConfigError(f"{where}: frame_period = {model.frame_period:g} s must be "
+                                  f"the node's period {cfg.period:g} s (one frame of readings "
+                                  "per cycle)")
+        self.codec = SensorCodec(codec)
+        self.wire_lo, self.wire_hi = self.codec.limits()
+        bad = (model.range_min < self.wire_lo - 1e-9) | (model.range_max > self.wire_hi + 1e-9)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise NodeConfigError(f"{where}: {CHANNELS[i]} range [{model.range_min[i]:g}, "
+                                  f"{model.range_max[i]:g}] is wider than the wire's "
+                                  f"[{self.wire_lo[i]:g}, {self.wire_hi[i]:g}]")
+        self._signal_rows = SignalRows.build(plant)
+        self.exc_rows = plant.excitation_rows(exc)  # a driver of segments sets its own
+        # the plant's hook runs at every RK4 integration point: every second sample
+        self._stream = SensorStream(model, 2.0 * exc.dt, cfg.sensor_seed)
+        try:
+            self.faults = SensorFaults(faults, model.range_min, model.range_max,
+                                       self.wire_lo, self.wire_hi)
+        except FaultConfigError as exc_:
+            raise NodeConfigError(str(exc_)) from None
+
+    def push(self, k: int, s: np.ndarray) -> None:
+        """Plant state s at sample k (an integration point): feed the sensors' low-pass."""
+        if self.pushed == k:
+            return
+        self._stream.push(true_signals(self.plant, s[None], self.exc_rows[k][None],
+                                       self._signal_rows)[0])
+        self.pushed = k
+
+    def frames(self, n: int, t_sim: float) -> list[can.Message]:
+        """Cycle n (simulated time t_sim): one frame of readings, the faults, the frames."""
+        new_speed = self._stream.frame % int(self.model.hold[SPEED]) == 0
+        readings = self._stream.read()
+        drop: frozenset[str] = frozenset()
+        if self.faults:
+            readings, drop = self.faults.apply(t_sim, readings)
+        clipped = np.clip(readings, self.wire_lo, self.wire_hi)  # NaN stays NaN
+        if not np.array_equal(clipped, readings, equal_nan=True):
+            self.readings_clipped += 1
+        msgs = []
+        if new_speed:
+            self._speed_counter = (self._speed_counter + 1) % SEQ_MODULUS
+            if dbm.SPEED_MESSAGE in drop:
+                self.frames_dropped += 1
+            else:
+                msgs.append(self.codec.encode_speed(clipped[SPEED], self._speed_counter))
+                self.speed_frames_sent += 1
+        for name, m in zip(dbm.SENSOR_MESSAGES, self.codec.encode(clipped, n), strict=True):
+            if name in drop:
+                self.frames_dropped += 1
+            else:
+                msgs.append(m)
+                self.frames_sent += 1
+        self.readings.append(clipped)
+        return msgs
+
+    def summary(self, seed: int) -> dict[str, Any]:
+        """The node summary's sensor counts (a JSON contract: the keys stay)."""
+        return {"sensor_seed": seed,
+                "sensor_frames_sent": self.frames_sent,
+                "speed_frames_sent": self.speed_frames_sent,
+                "sensor_frames_dropped": self.frames_dropped,
+                "sensor_readings_clipped": self.readings_clipped,
+                "sensor_pushes_at_instant": self.pushes_at_instant,
+                "sensor_faults": self.faults.stats()}
