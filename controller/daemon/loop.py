@@ -35,7 +35,15 @@ from controller.daemon.config import DaemonConfig
 from controller.daemon.logs import JsonLog
 from controller.daemon.metrics import Stats
 from controller.daemon.sdnotify import Notifier, WatchdogPinger
-from controller.daemon.wire import CommandMode, ControllerStatus, FrameEvent, StateEvent, Wire
+from controller.daemon.wire import (
+    FOREIGN_STATUS,
+    CommandMode,
+    ControllerStatus,
+    FrameEvent,
+    StateEvent,
+    Wire,
+    log_due,
+)
 from controller.daemon.worker import ERROR, Answer, SolverWorker, ThreadWorker, WorkerError
 from dbc.sequence import ANSWER_CYCLES
 from plant.damper_region import PassivityRegion
@@ -54,6 +62,7 @@ LOCKSTEP_MAX_SPREAD = 1.0  # s, a lockstep state's frame spread (DbcWire.set_max
 GC_FULL_EVERY = 2000  # cycles between full collections of the unfrozen objects
 CYCLE_WAIT = 0.001  # s the loop waits in place (at most) for the rest of a state cycle
 MAX_BATCH = 256  # frames read from the bus before they are handled (about 50 states)
+FOREIGN_STATUS_LOG_EVERY = 100  # foreign_status records: the first ten, then every 100th
 
 
 @dataclass
@@ -290,9 +299,11 @@ class ControlLoop:
         st.worst_pickup.offer(age, seq64, now)
         late = superseded or age > self.max_state_age
         if late and not faults:
-            # a state skipped unsolved is still checked: an implausible one is bad input (not
-            # answered, not valid input for the watchdog) on the path below, like a fresh one
-            faults = W.plausibility_faults(ev.meas, None, self.plaus)
+            # a state skipped unsolved gets the fresh path's checks (range, and consistency
+            # with the previous valid state): an implausible or inconsistent one is bad input
+            # (not answered, not valid input for the watchdog) on the path below, like a fresh
+            # one
+            faults = W.plausibility_faults(ev.meas, self._prev_state(seq64, t_arr), self.plaus)
         if late and not faults:
             # The loop got to this state too late to solve it within its deadline (the daemon
             # lagged: stall, burst, slow host), or it already holds a newer one. Not solved:
@@ -304,6 +315,9 @@ class ControlLoop:
             answered = (self.cfg.timing.answer_skipped and newer < ANSWER_CYCLES
                         and self._answer_skipped(ev, seq64, t_arr, deadline, superseded))
             self._skip_stale(ev, seq64, now, age, superseded, answered=answered, newer=newer)
+            if W.REPEATED not in self.wd.last_kinds:
+                # valid input (the watchdog's on_skipped): the previous state of the next one
+                self._prev_meas, self._prev_seq64, self._prev_t = ev.meas, seq64, t_arr
             return None
         if self._stale_run:
             self.log.emit("info", "stale_run_end", skipped=self._stale_run, seq64=seq64)
@@ -320,9 +334,7 @@ class ControlLoop:
             if w.outstanding < self.cfg.timing.max_outstanding:
                 rid, t_req = self._request(w, seq64, ev.meas, send_at)
         if not faults:
-            prev = self._prev_meas if (self._prev_seq64 == seq64 - 1 and t_arr - self._prev_t
-                                       <= self.wd.cfg.late_after) else None
-            faults += W.plausibility_faults(ev.meas, prev, self.plaus)
+            faults += W.plausibility_faults(ev.meas, self._prev_state(seq64, t_arr), self.plaus)
         before = self.wd.mode
         mode, answer = self.wd.on_state(t_arr, ev.seq, faults)
         for f in faults:
@@ -342,6 +354,14 @@ class ControlLoop:
         passive_u, _ = self.safety.passive(v)
         return _Cycle(now, t_arr, deadline, send_at, seq64, rate_ref, mode, w, rid, t_req, v,
                       passive_u)
+
+    def _prev_state(self, seq64: int, t_arr: float) -> Measurement | None:
+        """The previous valid state for the consistency check of state ``seq64`` (arrived at
+        ``t_arr``): the last one taken as valid input (answered, or skipped clean), if it is
+        state seq64 - 1 and arrived at most watchdog.late_after before; else None."""
+        if self._prev_seq64 == seq64 - 1 and t_arr - self._prev_t <= self.wd.cfg.late_after:
+            return self._prev_meas
+        return None
 
     def _decide(self, cy: _Cycle, ev: StateEvent) -> None:
         """The command of an admitted state (``cy.forces``, ``cy.cmd_mode``, ``cy.msg``,
@@ -668,6 +688,12 @@ class ControlLoop:
     def on_frame_event(self, ev: FrameEvent, now: float) -> None:
         if ev.kind == "unknown_id":
             self.stats.unknown_frames += 1
+            return
+        if ev.kind == FOREIGN_STATUS:  # counted and logged; not state input: no fault
+            n = self.stats.foreign_status_frames = self.stats.foreign_status_frames + 1
+            if log_due(n, FOREIGN_STATUS_LOG_EVERY):
+                self.log.emit("warning", FOREIGN_STATUS, id=f"0x{ev.arbitration_id:08X}",
+                              detail=ev.detail, count=n)
             return
         before = self.wd.mode
         if ev.kind == "own_id":

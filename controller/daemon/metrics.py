@@ -147,6 +147,7 @@ class Stats:
     deadline_misses: int = 0  # a command put on the bus after its deadline
     unknown_frames: int = 0
     own_id_frames: int = 0
+    foreign_status_frames: int = 0  # status PGNs from another source (wire.FOREIGN_STATUS)
     tx_blocked: int = 0  # frames the whitelist refused
     tx_errors: int = 0  # bus.send raised
     status_frames: int = 0
@@ -193,6 +194,7 @@ class Stats:
             "deadline_misses": self.deadline_misses,
             "unknown_frames": self.unknown_frames,
             "own_id_frames": self.own_id_frames,
+            "foreign_status_frames": self.foreign_status_frames,
             "tx_blocked": self.tx_blocked,
             "tx_errors": self.tx_errors,
             "status_frames": self.status_frames,
@@ -240,7 +242,8 @@ def format_summary(s: dict) -> str:
            f"{s['stale_superseded']} of them superseded, {s['stale_answered']} of them "
            "answered with a passive fallback"
            f", oldest {s['stale_age_max_ms']:.1f} ms), unknown frames "
-           f"{s['unknown_frames']}, own-id frames {s['own_id_frames']}, tx blocked "
+           f"{s['unknown_frames']}, own-id frames {s['own_id_frames']}, foreign status frames "
+           f"{s.get('foreign_status_frames', 0)}, tx blocked "
            f"{s['tx_blocked']}, late answers discarded {s['late_answers_discarded']}, "
            f"worker restarts {s['worker_restarts']}",
            *preview_line(s.get("preview") or {}),
@@ -304,6 +307,8 @@ class StatsCollector:
                 ("truckhil_unknown_frames", "Frames with unknown ids", s.unknown_frames),
                 ("truckhil_own_id_frames", "Our command id from another sender",
                  s.own_id_frames),
+                ("truckhil_foreign_status_frames", "DamperStatus / ControllerStatus frames "
+                 "from a foreign source address", s.foreign_status_frames),
                 ("truckhil_tx_blocked", "Frames refused by the TX whitelist", s.tx_blocked),
                 ("truckhil_late_answers", "Solver answers discarded as late", s.late_answers),
                 ("truckhil_demands_saturated", "Demands saturated onto the region",

@@ -54,8 +54,8 @@ class StateEvent:
 
 @dataclass
 class FrameEvent:
-    """A frame that is not (part of) a good state: ``kind`` is a watchdog fault kind or
-    ``"unknown_id"``; ``arbitration_id`` for the logs."""
+    """A frame that is not (part of) a good state: ``kind`` is a watchdog fault kind,
+    ``"unknown_id"``, ``"own_id"`` or ``FOREIGN_STATUS``; ``arbitration_id`` for the logs."""
 
     kind: str
     arbitration_id: int
@@ -151,12 +151,25 @@ STATUS_TO_FAULT = {  # dbc.e2e.E2EStatus name -> watchdog fault kind (state fram
 }
 
 
+FOREIGN_STATUS = "foreign_status"  # a DamperStatus / ControllerStatus frame from another source
+# address: counted and logged (rate-limited), never an input fault (the daemon does not read
+# status frames; a second node on the bus claiming one of them is worth knowing about)
+
+
+def log_due(n: int, every: int) -> bool:
+    """Whether the ``n``-th occurrence (1-based) of a rate-limited log record is written:
+    the first ten, then every ``every``-th."""
+    return n <= 10 or n % every == 0
+
+
 class DbcWire:
     """The daemon's Wire over dbc.codec.Codec and dbc.receiver.StateReceiver.
 
     Frame verdicts of the codec's receiver map onto watchdog fault kinds (state frames only;
     see ``STATUS_TO_FAULT``); a cycle the receiver had to drop incomplete is a ``timeout``;
-    unknown ids are ``unknown_id``; our command PGN from another source address is ``own_id``.
+    unknown ids are ``unknown_id``; our command PGN from another source address is ``own_id``;
+    the DamperStatus or ControllerStatus PGN from another source address is ``foreign_status``
+    (``FOREIGN_STATUS``: counted, not an input fault).
     The arrival time of a state is the local monotonic time of its *first* frame, corrected
     by that frame's age from its bus timestamp (kernel receive time on socketcan; FrameAge).
 
@@ -209,6 +222,7 @@ class DbcWire:
         self._q_off = np.array([cmd.offsets[j] for j in idx], dtype=float)
         self.fast_quantize = self._verify_fast_quantizer()
         self._state_names = set(dbm.STATE_MESSAGES)
+        self._status_names = {dbm.CONTROLLER_STATUS_MESSAGE, dbm.DAMPER_STATUS_MESSAGE}
         self._cycle_starts = 0
         self._first_t = 0.0
         self._incomplete = 0
@@ -309,6 +323,8 @@ class DbcWire:
             events.append(FrameEvent("unknown_id", res.frame_id, res.detail))
         elif status == "WRONG_SOURCE" and res.name == self._dbm.COMMAND_MESSAGE:
             events.append(FrameEvent("own_id", res.frame_id, res.detail))
+        elif status == "WRONG_SOURCE" and res.name in self._status_names:
+            events.append(FrameEvent(FOREIGN_STATUS, res.frame_id, res.detail))
         elif self.preview_rx.is_preview(res.name):
             self._on_preview(res)
         elif self._is_input(res.name):
@@ -350,7 +366,7 @@ class DbcWire:
 
     def _log_preview(self, kind: str, detail: str) -> None:
         n = self._logged[kind] = self._logged[kind] + 1
-        if n > 10 and n % self.preview_log_every:
+        if not log_due(n, self.preview_log_every):
             return
         fields = {"kind": kind, "detail": detail, "count": self.preview_counts[kind]}
         if self.preview_log is not None:
