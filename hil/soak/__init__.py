@@ -42,8 +42,9 @@ One module per concern: ``config`` (exit codes, defaults, SoakConfig, parse_dura
 ``segments`` (the road), ``node`` (SoakPlant and its running audit SoakTally, imported only
 by the plant process), ``plant`` (run_plant, the plant process), ``probes``
 (/proc: memory, CPU, solver processes, the solver killer, the memory sampler), ``log_audit``
-(the bus-log audit, solver recovery), ``verdict`` (report dict -> verdict), ``runner``
-(run_soak: the rig's processes) and ``report`` (the text report). The names below are the
+(the bus-log audit, solver recovery), ``verdict`` (report dict -> verdict), ``processes``
+(the rig as OS processes), ``runner`` (run_soak: the rig started, audited and judged) and
+``report`` (the text report). The names below are the
 package's interface (``from hil import soak as S``; ``S.run_soak``, ``S.verdict``, ...).
 """
 
@@ -87,17 +88,19 @@ from hil.soak.probes import (
     solver_pid,
     solver_pids,
 )
+from hil.soak.processes import (
+    DAEMON_SOCKETCAN_YAML,
+    MALLOC_ENV,
+    rig_env,
+    start_lean_recorder,
+    wait_for_frame,
+)
 from hil.soak.report import (
     format_report,
 )
 from hil.soak.runner import (
-    DAEMON_SOCKETCAN_YAML,
-    MALLOC_ENV,
-    rig_env,
     run_soak,
     split_schedule,
-    start_lean_recorder,
-    wait_for_frame,
 )
 from hil.soak.segments import (
     soak_segments,
