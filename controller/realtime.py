@@ -19,6 +19,13 @@ import os
 import sys
 from collections.abc import Iterable, Iterator
 
+
+def solver_priority(loop_priority: int) -> int:
+    """The solver's SCHED_FIFO priority under a control loop at ``loop_priority`` (config
+    realtime.priority): one below it, so the loop preempts its own solver, and at least 1."""
+    return max(loop_priority - 1, 1)
+
+
 # The SCHED_FIFO ladder (1-99, a higher priority preempts a lower one). The order is what
 # matters: whatever delivers or watches the frames runs above whatever reacts to them, so that
 # a late command is the daemon's own lateness and not the rig's.
@@ -27,7 +34,7 @@ SOFTIRQ_PRIORITY = 70  # the UML guest's ksoftirqd, which delivers the vcan fram
 PLANT_PRIORITY = 60  # the plant node (demo, soak): its samples go out on time
 FAULTS_PRIORITY = 55  # the fault proxy: it is the wire, above the daemon, below the plant
 LOOP_PRIORITY = 50  # the daemon's control loop (config realtime.priority, its default)
-SOLVER_PRIORITY = LOOP_PRIORITY - 1  # the solver process: max(realtime.priority - 1, 1)
+SOLVER_PRIORITY = solver_priority(LOOP_PRIORITY)  # the solver process, one below the loop
 RECORDER_PRIORITY = 40  # the demo's recorder thread, below the daemon (it shares the GIL)
 UML_HOST_PRIORITY = 10  # host SCHED_FIFO of the UML guest, below the host's kernel threads
 

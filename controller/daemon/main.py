@@ -71,6 +71,7 @@ def _err(msg: str) -> None:
 
 def worker_spec(cfg):
     from controller.daemon.worker import Injection, WorkerSpec
+    from controller.realtime import solver_priority
 
     t = cfg.testing
     inj = Injection(slow_seqs=t.slow_seqs, slow_s=t.slow_s, block_seqs=t.block_seqs,
@@ -79,7 +80,7 @@ def worker_spec(cfg):
     return WorkerSpec(controller=cfg.controller.name, params_path=cfg.controller.params,
                       design_params_path=cfg.controller.design_params, factory=t.factory,
                       injection=inj, cpu_affinity=cfg.realtime.worker_cpu_affinity or None,
-                      sched_priority=(max(cfg.realtime.priority - 1, 1)
+                      sched_priority=(solver_priority(cfg.realtime.priority)
                                       if cfg.realtime.sched_fifo else None),
                       busy_poll=cfg.realtime.busy_poll, period=cfg.timing.period,
                       start_method=cfg.controller.worker_start)

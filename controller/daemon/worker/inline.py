@@ -1,0 +1,82 @@
+"""The controller called in the loop thread itself (controller.executor inline):
+:class:`InlineWorker`."""
+
+from __future__ import annotations
+
+import os
+import time
+
+from plant.state import Measurement
+
+from .pipe import Answer
+from .protocol import Clock, WorkerError
+from .solver import build_warm_controller, controller_timing, solve_one
+from .thread import ThreadWorker, build_error
+
+
+class InlineWorker(ThreadWorker):
+    """The controller called in the loop thread itself (controller.executor inline): no pipe,
+    no thread, no wake-up. Only for the bounded numpy laws of config.INLINE_CONTROLLERS
+    (passive, constant: a few operations on 4-vectors, ~0.03 ms): such a call cannot hang in a
+    way that would not stop the loop anyway, so the separate timing path buys nothing there and
+    its IPC was the largest part of the passive controller's cycle (docs/daemon.md). A
+    :class:`Worker` as the other executors: :meth:`request` solves at once (the speculative
+    request then solves before the checks), :meth:`wait` hands the answer over."""
+
+    kind = "inline"
+
+    def start(self, wait: float | None = 60.0) -> None:
+        spec = self.spec
+        try:
+            ctrl, budget_attr = build_warm_controller(spec)
+        except BaseException as exc:  # noqa: BLE001 - reported like the other executors
+            self.failed = build_error(exc)
+            raise WorkerError(f"inline controller {spec.controller!r} failed to build: "
+                              f"{self.failed}") from exc
+        self._ctrl = ctrl
+        self._budget_attr = budget_attr
+        self.controller_info = controller_timing(ctrl)
+        self._answers.clear()
+        self._forget()
+        self.ready = True
+
+    def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+        rid = self._new_id()
+        u, dt, cpu, status = solve_one(self._ctrl, self._budget_attr, self.spec.injection,
+                                       seq64, float(meas.t), float(meas.speed), budget,
+                                       meas.x, meas.preview)
+        self._answers.append((rid, seq64, u, dt, cpu, status))
+        self._sent(rid, now)
+        return rid
+
+    def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
+             spin: float = 0.0) -> Answer | None:
+        while self._answers:
+            ans = self._take(self._answers.popleft(), clock)
+            if ans is not None and ans.req_id == rid:
+                return ans
+        return None
+
+    def drain(self, clock: Clock = time.monotonic) -> int:
+        n = 0
+        while self._answers:
+            if self._take(self._answers.popleft(), clock) is not None:
+                n += 1
+        return n
+
+    def poll_ready(self, timeout: float = 0.0) -> bool:
+        return self.ready
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self.ready = False
+
+    def kill(self) -> None:
+        self.ready = False
+
+    def restart(self) -> None:
+        self.restarts += 1
+        self.start()
+
+    @property
+    def pid(self) -> int | None:
+        return os.getpid() if self.ready else None
