@@ -19,9 +19,10 @@ The pieces, one module each:
   function: on time, late, hold, the fail-safe law after ``command_timeout_cycles`` missed
   instants, at startup or on the controller's request), and the saturation of a command at
   application (region at the true velocity at A_n);
-- hil/plant_sensor_frames.py: ``outputs = "sensors"``, the sensor frames instead of the states;
-- this module: :class:`PlantNode`, the clocks, the sends, DamperStatus at the DBC's cycle
-  (50 ms: forces applied, sticky saturation flags, damper mode), the run and its summary.
+- hil/plant_frames.py: the messages the node sends: the states (or, ``outputs = "sensors"``,
+  the sensor frames), the road preview, DamperStatus;
+- this module: :class:`PlantNode`, the clocks, the sends (DamperStatus at the DBC's cycle,
+  50 ms), the run and its summary.
 
 Two clocks:
 
@@ -35,7 +36,7 @@ Two clocks:
 
 Outputs (``NodeConfig.outputs``): ``state`` sends the 22 model states as the five TruckState
 frames (above); ``sensors`` runs the sensor model instead and sends the sensor frames of the DBC
-(hil/plant_sensor_frames.py). Everything else (commands, matching, actuation, audit, preview,
+(hil/plant_frames.py). Everything else (commands, matching, actuation, audit, preview,
 lockstep) is the same; the audit's margin of a command is then taken at the damper velocity of
 the *true* state at its instant (no velocity is sent), and ``saturated_commands`` counts the
 commands the damper had to saturate at the true velocity (the passivity clip). Drivers other
@@ -65,22 +66,27 @@ import numpy as np
 
 from controller.ring import Ring
 from dbc import database as dbm
-from dbc.codec import Codec, DamperMode, DamperStatus, SignalRangeError, TruckStateFrame
-from dbc.preview import PreviewCodec, wire_problem
-from hil.faults import Fault, SensorFaults
+from dbc.codec import Codec, DamperMode
+from hil.faults import Fault
 from hil.plant_apply import HOW, EcuInputs, apply_rule
 from hil.plant_config import CLOCKS, OUTPUTS, NodeConfig, NodeConfigError, steps
-from hil.plant_matching import FAILSAFE_REQUEST_MODES, REALIAS_CHAIN, CommandMatcher, Sent
+from hil.plant_frames import (
+    PreviewFrames,
+    SensorFrames,
+    StateFrames,
+    check_state_outputs,
+    status_message,
+)
+from hil.plant_matching import FAILSAFE_REQUEST_MODES, REALIAS_CHAIN, CommandMatcher
 from hil.plant_records import CommandRecord, NodeResult
-from hil.plant_sensor_frames import SensorFrames, check_state_outputs
 from plant.damper_region import PassivityRegion
 from plant.excitation import Excitation
 from plant.params import TruckParams
-from plant.preview import PreviewParams, PreviewSensor, RoadPreview, sensor_for
+from plant.preview import PreviewParams, PreviewSensor, sensor_for
 from plant.sensors.model import N_CHANNELS
 from plant.sensors.params import SensorParams
-from plant.state import DEFL_RATE, N_STATES
-from plant.truck import I_LAG, TruckPlant
+from plant.state import DEFL_RATE
+from plant.truck import TruckPlant
 
 # the names this module has always offered (``from hil.plant_node import X``)
 __all__ = ["CLOCKS", "FAILSAFE_REQUEST_MODES", "HOW", "OUTPUTS", "PLANT_RECEIVE_IDS",
@@ -92,6 +98,18 @@ __all__ = ["CLOCKS", "FAILSAFE_REQUEST_MODES", "HOW", "OUTPUTS", "PLANT_RECEIVE_
 PLANT_RECEIVE_IDS = ((dbm.ID_COMMAND, True),)
 # Cycles kept by the node's timing rings (busy, busy_cpu, send_lateness): 2^18, 22 min.
 TIMING_RING = 1 << 18
+
+
+def _forward(part: str, name: str, doc: str) -> Any:
+    """A node attribute that is ``name`` of its part ``part`` (read and write)."""
+
+    def get(self: PlantNode) -> Any:
+        return getattr(getattr(self, part), name)
+
+    def put(self: PlantNode, value: Any) -> None:
+        setattr(getattr(self, part), name, value)
+
+    return property(get, put, doc=doc)
 
 
 class PlantNode:
@@ -109,9 +127,13 @@ class PlantNode:
         self.stop = stop or threading.Event()
         self.plant = TruckPlant(params, "semi-active")
         self.region = PassivityRegion.from_params(params.dampers)
-        self._setup_preview(preview)
+        # road preview sensor (plant/preview.py): its profiles go out as RoadPreview1..4
+        self.preview = sensor_for(preview, excitation)
+        self.preview_out = PreviewFrames(self.preview, self.codec, cfg.period)
         self._setup_timing()
-        self._setup_wire()
+        lay = self.codec.layouts[dbm.COMMAND_MESSAGE]
+        self.force_resolution = float(lay.scales[lay.index("force_fl")])
+        self.state_out = StateFrames(self.plant, self.codec)
         self.matcher = CommandMatcher(cfg, self.codec, self.region)
         self._setup_run_state()
         self.sensors_mode = cfg.outputs == "sensors"
@@ -121,18 +143,6 @@ class PlantNode:
                                            sensor_faults)
         else:
             check_state_outputs(sensors, sensor_faults)
-
-    def _setup_preview(self, preview: PreviewSensor | PreviewParams | None) -> None:
-        """The road preview sensor (plant/preview.py): its profiles go out as RoadPreview1..4."""
-        self.preview = sensor_for(preview, self.exc)
-        if self.preview is not None:
-            why = wire_problem(self.preview.params, self.codec, self.cfg.period)
-            if why:
-                raise NodeConfigError(why)
-        self._pcodec = PreviewCodec(self.codec)
-        self._preview_last = -1  # index of the newest profile sent
-        self.previews_sent = 0
-        self.previews_out_of_range = 0  # sent invalid: a height outside the DBC range
 
     def _setup_timing(self) -> None:
         """Control period, actuation delay and status cadence in plant samples / cycles."""
@@ -150,21 +160,6 @@ class PlantNode:
                      self.codec.layouts[dbm.DAMPER_STATUS_MESSAGE].cycle_time)
         self.status_every = max(1, int(round(st_period / cfg.period)))
 
-    def _setup_wire(self) -> None:
-        """The DBC's resolutions and ranges the node needs."""
-        codec = self.codec
-        lay = codec.layouts[dbm.COMMAND_MESSAGE]
-        self.force_resolution = float(lay.scales[lay.index("force_fl")])
-        # DBC range of the state vector in x order (plus speed): a saturating sensor.
-        lo = np.empty(N_STATES + 1)
-        hi = np.empty(N_STATES + 1)
-        lo[codec.state_perm] = codec.state.lo
-        hi[codec.state_perm] = codec.state.hi
-        self._x_lo, self._x_hi = lo[:N_STATES], hi[:N_STATES]
-        self._speed_lo, self._speed_hi = float(lo[N_STATES]), float(hi[N_STATES])
-        st = codec.layouts[dbm.DAMPER_STATUS_MESSAGE]
-        self._status_f = float(st.hi[st.index("force_applied_fl")])
-
     def _setup_run_state(self) -> None:
         """The damper ECU's state and the run's counters."""
         self._timed_out = False
@@ -176,7 +171,6 @@ class PlantNode:
         self._t_prev_send = -math.inf  # monotonic s after the previous state's send
         self._t0_wall = 0.0
         self._wall_offset = 0.0  # s, time.time() - time.monotonic() at the start
-        self.clipped_states = 0
         self.states_skipped = 0  # realtime: states not sent, later than skip_state_after
         self.overruns = 0  # realtime: instants reached after their wall deadline
         self.clock_slips = 0  # realtime: instants that re-based the clock (slip_after)
@@ -195,64 +189,22 @@ class PlantNode:
         self._t_exit: float | None = None
         self._c_exit = 0.0
 
-    # -- the matcher's state under the names drivers and tests read (hil/soak/node.py) -----
-    @property
-    def records(self) -> list[CommandRecord]:
-        return self.matcher.records
-
-    @records.setter
-    def records(self, value: list[CommandRecord]) -> None:
-        self.matcher.records = value
-
-    @property
-    def _answers(self) -> dict[int, CommandRecord]:
-        return self.matcher.answers
-
-    @_answers.setter
-    def _answers(self, value: dict[int, CommandRecord]) -> None:
-        self.matcher.answers = value
-
-    @property
-    def _sent(self) -> dict[int, Sent]:
-        return self.matcher.sent
-
-    @property
-    def _n_next(self) -> int:
-        """The next state number to send (states sent or skipped so far)."""
-        return self.matcher.n_next
-
-    @_n_next.setter
-    def _n_next(self, value: int) -> None:
-        self.matcher.n_next = value
-
-    @property
-    def realiased(self) -> int:
-        return self.matcher.realiased
-
-    @property
-    def realiased_applied(self) -> int:
-        return self.matcher.realiased_applied
-
-    @property
-    def other_frames(self) -> int:
-        return self.matcher.other_frames
-
-    @property
-    def _sensor_faults(self) -> SensorFaults:
-        """outputs "sensors": the SensorFaults acting on the readings."""
-        assert self.sensor_out is not None
-        return self.sensor_out.faults
-
-    @property
-    def _exc_rows(self) -> np.ndarray:
-        assert self.sensor_out is not None
-        return self.sensor_out.exc_rows
-
-    @_exc_rows.setter
-    def _exc_rows(self, rows: np.ndarray) -> None:
-        """A driver of segments gives the sensors its segment's excitation rows."""
-        assert self.sensor_out is not None
-        self.sensor_out.exc_rows = rows
+    # -- the parts' state under the names drivers and tests read (hil/soak/node.py) -------
+    records = _forward("matcher", "records", "the command records (hil/plant_matching.py)")
+    _answers = _forward("matcher", "answers", "state n -> its (first) answer")
+    _sent = _forward("matcher", "sent", "state n -> (wall s before, after its frames, v)")
+    _n_next = _forward("matcher", "n_next", "the next state number (sent or skipped so far)")
+    realiased = _forward("matcher", "realiased", "answers re-attributed after the fact")
+    realiased_applied = _forward("matcher", "realiased_applied", "of those, applied")
+    other_frames = _forward("matcher", "other_frames", "frames that are not DamperCommands")
+    clipped_states = _forward("state_out", "clipped", "states with a value clipped")
+    previews_sent = _forward("preview_out", "sent", "road preview profiles sent")
+    previews_out_of_range = _forward("preview_out", "out_of_range",
+                                     "profiles sent invalid (a height outside the DBC range)")
+    _sensor_faults = _forward("sensor_out", "faults", 'outputs "sensors": the SensorFaults')
+    _exc_rows = _forward("sensor_out", "exc_rows",
+                         'outputs "sensors": the excitation rows the sensors read (a driver of '
+                         "segments sets its segment's)")
 
     # -- bus ------------------------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
@@ -334,28 +286,16 @@ class PlantNode:
         self._modes.append(act.mode.name)
 
     def _status(self, s: np.ndarray) -> None:
-        plant = self.plant
-        v = plant.measure_rows[DEFL_RATE] @ s
-        u = plant.damper.saturate_fast(v, s[I_LAG])
-        u = np.clip(u, -self._status_f, self._status_f)
-        st = DamperStatus(forces=u, saturated=self._sticky_sat.copy(), mode=self._damper_mode)
+        sat = self._sticky_sat.copy()
         self._sticky_sat[:] = False
         try:
-            self._send(self.codec.encode_damper_status(st))
+            self._send(status_message(self.plant, self.codec, s, sat, self._damper_mode))
         except ValueError:
             self.tx_errors += 1
 
     # -- what the node sends ----------------------------------------------------------------
     def _send_state(self, n: int, k: int, s: np.ndarray) -> float:
-        exc = self.exc
-        meas = self.plant.measure(s, t=float(exc.t[k]), speed=float(exc.speed[k]), seq=n)
-        x = np.clip(meas.x, self._x_lo, self._x_hi)
-        speed = min(max(meas.speed, self._speed_lo), self._speed_hi)
-        if not np.array_equal(x, meas.x) or speed != meas.speed:
-            self.clipped_states += 1
-        frame = TruckStateFrame(seq=n, x=x, speed=speed)
-        msgs = self.codec.encode_state(frame)
-        v_q = self.codec.quantize_state(frame).x[DEFL_RATE].copy()
+        msgs, v_q = self.state_out.frames(n, self.exc, k, s)
         return self._transmit(n, msgs, v_q)
 
     def _transmit(self, n: int, msgs: list[can.Message], v: np.ndarray) -> float:
@@ -397,25 +337,9 @@ class PlantNode:
         return {} if out is None else out.summary(self.cfg.sensor_seed)
 
     def _send_preview(self, t_sim: float) -> None:
-        """After state n: the newest profile delivered by t_sim, if not sent yet, with its age
-        at the next state cycle (the daemon dates it there: dbc/preview.py)."""
-        sensor = self.preview
-        assert sensor is not None
-        i = sensor.index_at(t_sim)
-        if i < 0 or i == self._preview_last:
-            return
-        self._preview_last = i
-        prof = sensor.profile(i)
-        age = t_sim + self.cfg.period - prof.t
-        try:
-            msgs = self._pcodec.encode(prof, i, age)
-        except SignalRangeError:  # a height beyond +-0.127 m: say so rather than clip
-            self.previews_out_of_range += 1
-            msgs = self._pcodec.encode(RoadPreview(t=prof.t, ds=prof.ds, heights=np.zeros_like(
-                prof.heights), valid=False), i, age)
-        for m in msgs:
+        """After state n: the newest road preview profile, if not sent yet."""
+        for m in self.preview_out.frames(t_sim):
             self._send(m)
-        self.previews_sent += 1
 
     # -- one control instant ----------------------------------------------------------------
     def on_instant(self, n: int, k: int, t_sim: float, s: np.ndarray, send: bool = True) -> None:
