@@ -96,16 +96,12 @@ class SoakPlant(PlantNode):
 
     def run_soak(self, segments: list, duration: float,
                  prune_every: int = 200) -> dict[str, Any]:
-        """``prune_every`` instants the records that can no longer change go into the
-        running audit (small pieces in the slack after an instant, not one long pause per
+        """Run ``segments`` (cycled) for ``duration`` s of states and return the summary.
+        ``prune_every`` instants the records that can no longer change go into the running
+        audit (small pieces in the slack after an instant, not one long pause per
         segment)."""
 
-        cfg = self.cfg
-        n_ctrl, delay = self.n_ctrl, self.delay_cycles
-        realtime = cfg.clock == "realtime"
-        agg = SoakTally(force_tolerance(self.codec))
-        how_total: Counter = Counter()
-        n_total = int(round(duration / cfg.period))
+        loop = _SoakLoop(self, duration, prune_every)
         self._drain(None)
         self.start_clock()
         state = None
@@ -113,75 +109,34 @@ class SoakPlant(PlantNode):
         seg_i = 0
         t_wall0 = time.time()
         c_wall0 = time.process_time()
-        stopped = False
-        # records of the last REALIAS_CHAIN states stay: an aliased tail can still be
-        # re-attributed (PlantNode._realias) before they go into the running audit
-        keep = max(cfg.max_age_cycles, delay + 2, REALIAS_CHAIN)
-        # s of wall from a segment's last instant (its exit) to the next segment's first
-        # (its hook, before it waits for its due time): the switch's own work
-        switch = array("d")
-        t_last = [0.0]
-        sensors = self.sensors_mode
-        faults = self._sensor_faults.faults if sensors else ()
-        # per sensor fault: [wall s of the first frame it acted on, of the last, n first, last]
-        windows: list[list[float | int | None]] = [[None] * 4 for _ in faults]
-        while n0 < n_total and not self.stop.is_set():
+        while n0 < loop.n_total and not self.stop.is_set():
             exc = segments[seg_i % len(segments)]
             seg_i += 1
             self.exc = exc
-            t_grid = exc.t
-            t_off = n0 * cfg.period
-
-            k_join = t_grid.size - 1  # the next segment's first instant: sent there
-            if sensors:  # the sensor signals of this segment's road (cached: cache_rows)
+            if loop.sensors:  # the sensor signals of this segment's road (cached: cache_rows)
                 self._exc_rows = self.plant.excitation_rows(exc)
-
-            def hook(k: int, s: np.ndarray, n0=n0, t_off=t_off, t_grid=t_grid,
-                     k_join=k_join) -> None:
-                nonlocal stopped
-                # (at k_join the state is the next segment's state0: acting here too
-                # sent that instant's state twice, a REPEATED E2E counter that degraded
-                # the daemon for 20 cycles at every join; the sensors are fed there once too,
-                # at the next segment's k = 0)
-                if stopped or k == k_join:
-                    return
-                if sensors:
-                    self.on_sample(k, s)
-                if k % n_ctrl:
-                    return
-                n = n0 + k // n_ctrl
-                if n >= n_total or self.stop.is_set():
-                    stopped = True
-                    return
-                if k == 0 and n:
-                    switch.append(time.monotonic() - t_last[0])
-                t_sim = t_off + float(t_grid[k])
-                self.on_instant(n, k, t_sim, s)
-                for f, w in zip(faults, windows, strict=True):
-                    if f.active(t_sim) and n in self._sent:
-                        wall = self._sent[n][1]
-                        if w[0] is None:
-                            w[0], w[2] = wall, n
-                        w[1], w[3] = wall, n
-                if n % prune_every == 0:
-                    how_total.update(self._how)
-                    agg.add_all(self.prune(self._n_next - 1 - keep))
-                t_last[0] = self._t_exit or 0.0
-
-            raw = self.plant.simulate(exc, hook=hook, state0=state)
+            loop.begin(exc, n0)
+            raw = self.plant.simulate(exc, hook=loop.hook, state0=state)
             state = raw.states[-1].copy()
-            n0 += (exc.t.size - 1) // n_ctrl
+            n0 += (exc.t.size - 1) // self.n_ctrl
             del raw
-            if stopped:
+            if loop.stopped:
                 break
-        self._drain(time.monotonic() + (0.02 if realtime else 0.05))
-        how_total.update(self._how)
-        agg.add_all(self.prune(self._n_next + 1))
+        self._drain(time.monotonic() + (0.02 if self.cfg.clock == "realtime" else 0.05))
+        loop.prune(self._n_next + 1)
+        return self._soak_summary(loop, seg_i, t_wall0, c_wall0)
+
+    def _soak_summary(self, loop: _SoakLoop, segments: int, t_wall0: float,
+                      c_wall0: float) -> dict[str, Any]:
+        """The plant's report of a soak (``segments`` run, started at wall ``t_wall0`` and
+        process time ``c_wall0``)."""
+        cfg = self.cfg
+        switch = loop.switch
         return {
-            "clock": cfg.clock, "states_sent": self._n_next, "segments": seg_i,
+            "clock": cfg.clock, "states_sent": self._n_next, "segments": segments,
             "wall_start": t_wall0, "wall_s": time.time() - t_wall0,
             "cpu_s": time.process_time() - c_wall0,
-            "actuation": dict(how_total), "overruns": self.overruns,
+            "actuation": dict(loop.how_total), "overruns": self.overruns,
             "max_lateness_ms": 1e3 * self.max_lateness, "tx_errors": self.tx_errors,
             "other_frames": self.other_frames, "states_clipped": self.clipped_states,
             "states_skipped_late": self.states_skipped,
@@ -200,6 +155,80 @@ class SoakPlant(PlantNode):
             **self._sensor_summary(),
             **({"sensor_fault_windows": [
                 {"wall_first": w[0], "wall_last": w[1], "n_first": w[2], "n_last": w[3]}
-                for w in windows]} if sensors else {}),
-            "audit": agg.summary(self._n_next - self.states_skipped),
+                for w in loop.windows]} if loop.sensors else {}),
+            "audit": loop.agg.summary(self._n_next - self.states_skipped),
         }
+
+
+class _SoakLoop:
+    """One :meth:`SoakPlant.run_soak`: the segment being run (``begin``), the plant's hook at
+    each integration point (``hook``: sensors, the control instant, the sensor faults'
+    windows, the running audit) and what the run collects between segments."""
+
+    def __init__(self, node: SoakPlant, duration: float, prune_every: int) -> None:
+        cfg = node.cfg
+        self.node, self.n_ctrl, self.prune_every = node, node.n_ctrl, prune_every
+        self.n_total = int(round(duration / cfg.period))
+        self.agg = SoakTally(force_tolerance(node.codec))
+        self.how_total: Counter = Counter()
+        # records of the last REALIAS_CHAIN states stay: an aliased tail can still be
+        # re-attributed (PlantNode._realias) before they go into the running audit
+        self.keep = max(cfg.max_age_cycles, node.delay_cycles + 2, REALIAS_CHAIN)
+        # s of wall from a segment's last instant (its exit) to the next segment's first
+        # (its hook, before it waits for its due time): the switch's own work
+        self.switch = array("d")
+        self.t_last = 0.0
+        self.sensors = node.sensors_mode
+        self.faults = node._sensor_faults.faults if self.sensors else ()
+        # per sensor fault: [wall s of the first frame it acted on, of the last, n first, last]
+        self.windows: list[list[float | int | None]] = [[None] * 4 for _ in self.faults]
+        self.stopped = False
+        # the segment being run: its first state's number, sim time offset, grid, join index
+        self.n0, self.t_off, self.t_grid, self.k_join = 0, 0.0, np.zeros(1), 0
+
+    def begin(self, exc, n0: int) -> None:
+        """The next segment (``exc``), whose first instant is state ``n0``."""
+        self.n0, self.t_off, self.t_grid = n0, n0 * self.node.cfg.period, exc.t
+        self.k_join = exc.t.size - 1  # the next segment's first instant: sent there
+
+    def hook(self, k: int, s: np.ndarray) -> None:
+        """The plant's hook at integration point ``k`` of the segment (state ``s``)."""
+        # (at k_join the state is the next segment's state0: acting here too sent that
+        # instant's state twice, a REPEATED E2E counter that degraded the daemon for 20
+        # cycles at every join; the sensors are fed there once too, at the next segment's
+        # k = 0)
+        if self.stopped or k == self.k_join:
+            return
+        node = self.node
+        if self.sensors:
+            node.on_sample(k, s)
+        if k % self.n_ctrl:
+            return
+        n = self.n0 + k // self.n_ctrl
+        if n >= self.n_total or node.stop.is_set():
+            self.stopped = True
+            return
+        if k == 0 and n:
+            self.switch.append(time.monotonic() - self.t_last)
+        t_sim = self.t_off + float(self.t_grid[k])
+        node.on_instant(n, k, t_sim, s)
+        if self.faults:
+            self._track_faults(n, t_sim)
+        if n % self.prune_every == 0:
+            self.prune(node._n_next - 1 - self.keep)
+        self.t_last = node._t_exit or 0.0
+
+    def _track_faults(self, n: int, t_sim: float) -> None:
+        """Widen each active sensor fault's window to state ``n`` once it is on the bus."""
+        sent = self.node._sent
+        for f, w in zip(self.faults, self.windows, strict=True):
+            if f.active(t_sim) and n in sent:
+                wall = sent[n][1]
+                if w[0] is None:
+                    w[0], w[2] = wall, n
+                w[1], w[3] = wall, n
+
+    def prune(self, upto: int) -> None:
+        """Records of states up to ``upto`` into the running audit (and their actuation)."""
+        self.how_total.update(self.node._how)
+        self.agg.add_all(self.node.prune(upto))
