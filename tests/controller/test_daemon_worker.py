@@ -1,4 +1,5 @@
-"""controller/daemon/worker.py: restarting a hung solver process must not stall the loop."""
+"""controller/daemon/worker/process.py (SolverWorker): restarting a hung solver process must not
+stall the loop."""
 
 from __future__ import annotations
 

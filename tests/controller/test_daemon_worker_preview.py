@@ -1,5 +1,5 @@
 """The solver executors carry Measurement.preview to the controller bit for bit
-(controller/daemon/worker.py: RequestEncoder / RequestDecoder over the solver process's pipe,
+(controller/daemon/worker/pipe.py: RequestEncoder / RequestDecoder over the solver process's pipe,
 the RoadPreview object itself to a solver thread or the inline call), and the daemon runs
 mpc-preview with it; mpc-oracle is refused (controller.base.offline_only)."""
 

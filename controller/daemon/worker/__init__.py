@@ -22,6 +22,8 @@ every cycle; an anytime controller's time budget is set for each request.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from controller.realtime import normal_priority
 
 from .child import WORKER_GC_EVERY, busy_poll_window
@@ -59,14 +61,15 @@ from .spec import FORKSERVER_PRELOAD, Injection, WorkerSpec
 from .thread import SWITCH_INTERVAL, ThreadWorker
 
 # controller.executor (config.resolved_executor) -> its executor; typed, so mypy checks that
-# each class satisfies Worker
-EXECUTORS: dict[str, type[Worker]] = {SolverWorker.kind: SolverWorker,
-                                      ThreadWorker.kind: ThreadWorker,
-                                      InlineWorker.kind: InlineWorker}
+# each one satisfies Worker
+EXECUTORS: dict[str, Callable[[WorkerSpec], Worker]] = {SolverWorker.kind: SolverWorker,
+                                                        ThreadWorker.kind: ThreadWorker,
+                                                        InlineWorker.kind: InlineWorker}
 
 
 def make_worker(cfg, spec: WorkerSpec) -> SolverWorker | ThreadWorker:
-    """The solver executor of ``controller.executor`` (config.resolved_executor)."""
+    """The solver executor of ``controller.executor`` (config.resolved_executor): the class
+    EXECUTORS names (the concrete type, which ControlLoop takes)."""
     from controller.daemon.config import resolved_executor
 
     kind = resolved_executor(cfg)

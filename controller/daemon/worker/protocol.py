@@ -51,7 +51,8 @@ class Worker(Protocol):
         """Stop the solver, waiting up to ``timeout`` s for it to end (then killed)."""
 
     def kill(self) -> None:
-        """End the solver now, whatever it is doing (a solve hung in C)."""
+        """End the solver now, whatever it is doing (a solve hung in C): the process is
+        killed, a thread abandoned (its answers ignored), the inline call marked not ready."""
 
     def restart(self) -> None:
         """Kill the solver and start a fresh one, waiting for neither (poll_ready says when the
