@@ -184,22 +184,58 @@ def sensor_problems(plant: dict[str, Any], faults: list[dict[str, Any]]) -> list
 
 
 def verdict(rep: dict[str, Any]) -> dict[str, Any]:
+    """The soak's verdict from its report: ok when no rule finds a problem (passivity, cycles
+    without a command beyond what the faults broke on purpose, real time, the 4-bit sequence,
+    the recorder, the solver kills, memory growth, the processes); ``unanswered_allowed``:
+    the cycles the faults broke on purpose."""
     a = rep["audit"]
     pl = rep.get("plant") or {}
-    plant = pl.get("audit") or {}
+    allow = _allowed(rep)
+    problems = _passivity_problems(rep, a, pl)
+    problems += _unanswered_problems(rep, a, allow)
+    problems += _realtime_problems(rep, pl)
+    problems += _sequence_problems(rep, a)
+    if rep.get("recorder_dropped"):
+        problems.append(f"the recorder lost {rep['recorder_dropped']} frame(s) (its receive "
+                        "queue was full: it was not scheduled for seconds): the log and its "
+                        "audit are incomplete")
+    problems += _solver_kill_problems(rep)
+    problems += rep["memory"]["over_limit"]
+    problems += rep.get("process_errors", [])
+    return {"ok": not problems, "problems": problems, "unanswered_allowed": allow}
+
+
+def _allowed(rep: dict[str, Any]) -> int:
+    """Cycles without a command the faults caused on purpose: the injector's, the sensor
+    faults' and the states after those while the estimate settles (not answered)."""
     sensor_faults = rep.get("sensor_faults") or []
     allow = allowed_unanswered(rep.get("injector")) + sensor_fault_unanswered(sensor_faults)
-    if sensor_faults:  # and the states after them while the estimate settles (not answered)
+    if sensor_faults:
         allow += int(((rep.get("daemon") or {}).get("input_faults") or {}).get(
             "sensor_settling", 0))
+    return allow
+
+
+def _passivity_problems(rep: dict[str, Any], a: dict[str, Any],
+                        pl: dict[str, Any]) -> list[str]:
+    """Non-passive commands on the bus (the log audit ``a``) or at the damper (the plant's
+    report ``pl``; with sensor frames :func:`sensor_problems`)."""
+    plant = pl.get("audit") or {}
     problems = []
     if a["non_passive"]:
         problems.append(f"{a['non_passive']} non-passive command(s) on the bus")
     if pl.get("outputs") == "sensors":
-        problems += sensor_problems(pl, sensor_faults)
+        problems += sensor_problems(pl, rep.get("sensor_faults") or [])
     elif plant.get("non_passive_applied"):
         problems.append(f"{plant['non_passive_applied']} non-passive command(s) applied by the "
                         "damper ECU")
+    return problems
+
+
+def _unanswered_problems(rep: dict[str, Any], a: dict[str, Any], allow: int) -> list[str]:
+    """More cycles without a command than ``allow`` (with the daemon's account of them), and
+    without an injector, unmatched or duplicated commands."""
+    problems = []
     if a["unanswered_states"] > allow:
         c = rep.get("unanswered_by_cause") or {}
         why = ""
@@ -216,6 +252,13 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
     if not rep.get("injector") and (a["unmatched_commands"] or a["duplicates"]):
         problems.append(f"{a['unmatched_commands']} unmatched and {a['duplicates']} duplicated "
                         "command(s)")
+    return problems
+
+
+def _realtime_problems(rep: dict[str, Any], pl: dict[str, Any]) -> list[str]:
+    """The plant node could not keep real time: states skipped late, or its clock slipped by
+    more than the allowed share of the run."""
+    problems = []
     skipped = pl.get("states_skipped_late", 0)
     if skipped:
         problems.append(f"{skipped} cycle(s) without a state: the plant node was more than "
@@ -227,6 +270,13 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
         problems.append(f"the plant's clock slipped {slip:.2f} s in {pl.get('clock_slips')} "
                         f"stall(s), more than {100 * max_slip:g} % of the run (the machine "
                         "could not keep real time)")
+    return problems
+
+
+def _sequence_problems(rep: dict[str, Any], a: dict[str, Any]) -> list[str]:
+    """Answers the 4-bit sequence cannot tell, out of order, or sent too late for it
+    (:func:`alias_check`)."""
+    problems = []
     if a.get("ambiguous_commands"):
         problems.append(f"{a['ambiguous_commands']} answer(s) whose state the 4-bit sequence "
                         "cannot tell (an alias or a burst)")
@@ -239,25 +289,27 @@ def verdict(rep: dict[str, Any]) -> dict[str, Any]:
         problems.append(f"the daemon sent an answer {value:.1f} ms after "
                         f"its state arrived (>= {al['limit_ms']:g} ms: it could carry a newer "
                         "state's 4-bit sequence)")
-    if rep.get("recorder_dropped"):
-        problems.append(f"the recorder lost {rep['recorder_dropped']} frame(s) (its receive "
-                        "queue was full: it was not scheduled for seconds): the log and its "
-                        "audit are incomplete")
+    return problems
+
+
+def _solver_kill_problems(rep: dict[str, Any]) -> list[str]:
+    """With ``--kill-solver-every``: every kill restarted, a solver running at each next kill,
+    and MPC back after each."""
     kills = rep.get("solver_kills")
-    if kills:
-        restarts = int((rep.get("daemon") or {}).get("worker_restarts") or 0)
-        if restarts < kills["kills"]:
-            problems.append(f"the daemon restarted its solver {restarts} time(s) after "
-                            f"{kills['kills']} kill(s)")
-        if kills["no_solver_running"]:
-            problems.append(f"{kills['no_solver_running']} time(s) no solver process was "
-                            f"running {kills['every_s']:g} s after the previous kill (its "
-                            "restart had not finished)")
-        stuck = [k for k in kills["at"] if k["pid"] is not None and "resumed_after_s" in k
-                 and k["resumed_after_s"] is None]
-        if stuck:
-            problems.append(f"MPC did not resume after {len(stuck)} solver kill(s) (no ACTIVE "
-                            f"command within {kills['every_s']:g} s)")
-    problems += rep["memory"]["over_limit"]
-    problems += rep.get("process_errors", [])
-    return {"ok": not problems, "problems": problems, "unanswered_allowed": allow}
+    if not kills:
+        return []
+    problems = []
+    restarts = int((rep.get("daemon") or {}).get("worker_restarts") or 0)
+    if restarts < kills["kills"]:
+        problems.append(f"the daemon restarted its solver {restarts} time(s) after "
+                        f"{kills['kills']} kill(s)")
+    if kills["no_solver_running"]:
+        problems.append(f"{kills['no_solver_running']} time(s) no solver process was "
+                        f"running {kills['every_s']:g} s after the previous kill (its "
+                        "restart had not finished)")
+    stuck = [k for k in kills["at"] if k["pid"] is not None and "resumed_after_s" in k
+             and k["resumed_after_s"] is None]
+    if stuck:
+        problems.append(f"MPC did not resume after {len(stuck)} solver kill(s) (no ACTIVE "
+                        f"command within {kills['every_s']:g} s)")
+    return problems
