@@ -139,8 +139,8 @@ class OsqpSolver:
     """OSQP path behind the same ``solve(qp, time_budget_s)`` interface as the IPM.
 
     eps: OSQP eps_abs = eps_rel (default 2e-3: on the split problem, whose relative termination
-    test no longer counts the 16 placeholder rattle rows, this takes the median 35 iterations
-    and gives the u_0 accuracy that 1e-3 gave on the padded problem); max_iter: iterations of
+    test counts no placeholder rattle rows, this takes a median 35 iterations for the u_0
+    accuracy of 1e-3 on a problem padded with the 16 rows); max_iter: iterations of
     one solve (default 120);
     max_iter_cycle: iterations of all solves of one cycle together (default None: the same
     max_iter, shared by the first solve and the re-solve; max_iter=200, max_iter_cycle=400 is

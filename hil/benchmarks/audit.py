@@ -6,7 +6,7 @@ log) and by ``truck-hil audit --stream`` (StreamAudit: the answer order fixed 2 
 latency and period in 10 us histograms). Each audit runs in a fresh process so that its peak
 RSS (VmHWM, reset after the imports) is its own; the figure that matters is the growth from
 the short to the long log, per hour of log (a 60-min soak's log has 4.4 M frames: the
-whole-log audit of it filled UML's 3 GB in session 7). Speed: frames per second, p50 over
+whole-log audit of it fills UML's 3 GB). Speed: frames per second, p50 over
 ``--rounds`` alternating rounds. Ratio: stream / whole frames per second (> 1: the streaming
 audit is faster).
 """
