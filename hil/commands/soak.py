@@ -36,37 +36,45 @@ import sys
 from controller.realtime import LOOP_PRIORITY, PLANT_PRIORITY, SOLVER_PRIORITY
 
 
+def _config(args: argparse.Namespace):
+    """The soak's SoakConfig from the command line (hil.soak.SoakError: bad input)."""
+    from hil import soak as S
+
+    cfg = S.SoakConfig(
+        duration=S.parse_duration(args.duration), interface=args.interface,
+        channel=args.channel or ("vcan0" if args.interface == "socketcan" else "soak"),
+        controller_channel=args.controller_channel, controller=args.controller,
+        daemon_config=args.config, params=args.params, faults=args.faults, log=args.log,
+        warmup=S.parse_duration(args.warmup), memory_limit_mb=args.memory_limit_mb,
+        segment=args.segment, seed=args.seed, rt=args.rt,
+        plant_rt_priority=args.plant_rt_priority,
+        plant_answer_wait=(args.plant_answer_wait_ms / 1e3 if args.plant_answer_wait_ms > 0
+                           else None),
+        command_timeout_cycles=args.command_timeout_cycles,
+        slip_after=None if args.slip_after_ms < 0 else args.slip_after_ms / 1e3,
+        max_slip_fraction=args.max_slip_percent / 100.0,
+        kill_solver_every=(S.parse_duration(args.kill_solver_every)
+                           if args.kill_solver_every else None),
+        estimator=args.estimator)
+    if cfg.memory_limit_mb <= 0:
+        raise S.SoakError(f"--memory-limit-mb must be positive, got {cfg.memory_limit_mb}")
+    if cfg.kill_solver_every is not None:
+        if cfg.kill_solver_every <= 0:
+            raise S.SoakError("--kill-solver-every must be positive, got "
+                              f"{args.kill_solver_every!r}")
+        if cfg.interface == "virtual":
+            raise S.SoakError("--kill-solver-every needs the daemon as its own process "
+                              "(--interface socketcan); the virtual soak runs it in-process")
+    return cfg
+
+
 def _main(args: argparse.Namespace) -> int:
     from dbc.bus import BusConfigError
     from hil import soak as S
     from hil.faults import FaultConfigError
 
     try:
-        cfg = S.SoakConfig(
-            duration=S.parse_duration(args.duration), interface=args.interface,
-            channel=args.channel or ("vcan0" if args.interface == "socketcan" else "soak"),
-            controller_channel=args.controller_channel, controller=args.controller,
-            daemon_config=args.config, params=args.params, faults=args.faults, log=args.log,
-            warmup=S.parse_duration(args.warmup), memory_limit_mb=args.memory_limit_mb,
-            segment=args.segment, seed=args.seed, rt=args.rt,
-            plant_rt_priority=args.plant_rt_priority,
-            plant_answer_wait=(args.plant_answer_wait_ms / 1e3 if args.plant_answer_wait_ms > 0
-                               else None),
-            command_timeout_cycles=args.command_timeout_cycles,
-            slip_after=None if args.slip_after_ms < 0 else args.slip_after_ms / 1e3,
-            max_slip_fraction=args.max_slip_percent / 100.0,
-            kill_solver_every=(S.parse_duration(args.kill_solver_every)
-                               if args.kill_solver_every else None),
-            estimator=args.estimator)
-        if cfg.memory_limit_mb <= 0:
-            raise S.SoakError(f"--memory-limit-mb must be positive, got {cfg.memory_limit_mb}")
-        if cfg.kill_solver_every is not None:
-            if cfg.kill_solver_every <= 0:
-                raise S.SoakError("--kill-solver-every must be positive, got "
-                                  f"{args.kill_solver_every!r}")
-            if cfg.interface == "virtual":
-                raise S.SoakError("--kill-solver-every needs the daemon as its own process "
-                                  "(--interface socketcan); the virtual soak runs it in-process")
+        cfg = _config(args)
     except (S.SoakError, FaultConfigError) as exc:
         print(f"truck-hil soak: {exc}", file=sys.stderr)
         return S.EXIT_INPUT

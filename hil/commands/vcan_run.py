@@ -43,6 +43,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="auto",
         help="auto: native when the host kernel has SocketCAN, else User-Mode Linux",
     )
+    _add_uml_options(p)
+    p.add_argument("--verbose", "-v", action="store_true", help="print mode and boot time")
+    p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND [ARGS...]")
+    p.set_defaults(func=_main)
+
+
+def _add_uml_options(p: argparse.ArgumentParser) -> None:
+    """The options of the UML guest: its memory, real-time throttling, ksoftirqd priority and
+    place on the host."""
     p.add_argument("--mem", default="2G", help="UML guest memory (default 2G; sparse, on /dev/shm)")
     p.add_argument(
         "--rt-throttle",
@@ -72,9 +81,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "where permitted and bounded: pinned to one of several CPUs, or the host's real-time "
         "throttling on; 0: SCHED_OTHER)",
     )
-    p.add_argument("--verbose", "-v", action="store_true", help="print mode and boot time")
-    p.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND [ARGS...]")
-    p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
