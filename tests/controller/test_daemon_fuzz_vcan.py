@@ -5,7 +5,8 @@ runs as a separate OS process, as in tests/hil/test_hil_vcan.py; this test is it
 vcan0. From a seeded ``numpy.random.Generator`` it sends a script of steps: valid TruckState
 cycles interleaved with every single-bit flip of every input frame (5 state + 4 preview
 messages x 64 bits), every wrong DLC (0..7), ids near the daemon's filters (other source
-addresses, neighbouring and random unknown PGNs, other priorities, 11-bit ids), E2E counter
+addresses, neighbouring and random unknown PGNs, other priorities, 11-bit ids, the DamperStatus
+and ControllerStatus PGNs from other source addresses), E2E counter
 jumps, repeats and the invalid counter 15, replayed old and duplicated cycles (stale and
 duplicate sequence numbers), out-of-range raw values, implausible states, bursts of cycles and
 RoadPreview1..4 profiles (valid, partial, corrupted, duplicated). The DBC's signals are fixed
@@ -24,10 +25,10 @@ liveness waits. Asserted:
 - every command is passive at the velocity of the state it answers (hil.audit's tally), every
   fail-safe frame is zero force, no command is ACTIVE before recover_cycles clean states
   followed the last bad input, each answerable state is answered exactly once, nothing else;
-- the daemon's counters equal the model's: input faults by kind, unknown frames, states,
-  unanswered states, preview bad frames (exact); profiles / partial bounded (a profile can be
-  given up when the vcan delivers its frames more than 0.1 s apart), stale states only from
-  the bursts (superseded, answered);
+- the daemon's counters equal the model's: input faults by kind, unknown frames, foreign
+  status frames (counted, no input fault), states, unanswered states, preview bad frames
+  (exact); profiles / partial bounded (a profile can be given up when the vcan delivers its
+  frames more than 0.1 s apart), stale states only from the bursts (superseded, answered);
 - after the fuzz, the first recover_cycles clean states bring ACTIVE answers back.
 
 The seed is in the test id (``...::test_daemon_process_survives_seeded_fuzz[seed7-unfiltered]``
@@ -49,7 +50,7 @@ import pytest
 
 from dbc import database as dbm
 from dbc.bus import open_bus
-from dbc.codec import SEQ_MODULUS, Codec, TruckStateFrame
+from dbc.codec import SEQ_MODULUS, TruckStateFrame
 from dbc.e2e import COUNTER_MODULUS, E2EStatus, p11_crc
 from dbc.preview import PreviewCodec
 from hil.audit import Record, RecordTally, force_tolerance
@@ -57,6 +58,20 @@ from plant.damper_region import PassivityRegion
 from plant.preview import RoadPreview
 from plant.state import DEFL_RATE
 from tests.controller.daemon_bus import FAILSAFE_REQUESTS, PARAMS, smooth_state
+from tests.controller.fuzz_frames import (
+    CODEC,
+    FRAME_FAULT,
+    INPUT_IDS,
+    INPUT_NAMES,
+    PREVIEW_NAMES,
+    STATE_NAMES,
+    STATUS_NAMES,
+    foreign_status,
+    other_source,
+    unknown_id,
+)
+from tests.controller.fuzz_frames import msg as _msg
+from tests.controller.fuzz_frames import with_id as _with_id
 from tests.hil.test_hil_vcan import LOCKSTEP_CFG, Rig
 
 pytestmark = pytest.mark.vcan
@@ -66,27 +81,10 @@ RECOVER = 20  # watchdog.recover_cycles (the daemon's default, set explicitly be
 TAIL = RECOVER + 10  # clean states after the fuzz
 ANSWER_WAIT_S = 60.0  # liveness only: UML on a loaded host can stall for seconds
 SPEED = 15.0
-CODEC = Codec()
 PCODEC = PreviewCodec(CODEC)
-STATE_NAMES = dbm.STATE_MESSAGES
-PREVIEW_NAMES = dbm.PREVIEW_MESSAGES
-INPUT_NAMES = STATE_NAMES + PREVIEW_NAMES
-INPUT_IDS = dbm.STATE_IDS + dbm.PREVIEW_IDS
-FRAME_FAULT = {E2EStatus.WRONG_CRC: "crc", E2EStatus.WRONG_LENGTH: "length",
-               E2EStatus.WRONG_SOURCE: "wrong_source", E2EStatus.WRONG_SEQUENCE: "missing",
-               E2EStatus.REPEATED: "repeated", E2EStatus.OUT_OF_RANGE: "out_of_range"}
 # bus.filter_pgns: the kernel admits these PGNs (EDP, DP, PF, PS) from any priority and
 # source, extended frames only (docs/daemon.md)
 FILTER_PGNS = {CODEC.layouts[n].pgn for n in (*INPUT_NAMES, dbm.COMMAND_MESSAGE)}
-
-
-def _msg(fid: int, data, extended: bool = True) -> can.Message:
-    data = bytes(data)
-    return can.Message(arbitration_id=fid, is_extended_id=extended, data=data, dlc=len(data))
-
-
-def _with_id(m: can.Message, fid: int, extended: bool = True) -> can.Message:
-    return _msg(fid, m.data, extended)
 
 
 # ------------------------------------------------------------------------- reference model
@@ -143,6 +141,9 @@ class Model:
                 status = E2EStatus.OUT_OF_RANGE
         if status == E2EStatus.UNKNOWN_ID:
             self.counts["unknown_frames"] += 1
+            return None
+        if status == E2EStatus.WRONG_SOURCE and name in STATUS_NAMES:
+            self.counts["foreign_status"] += 1  # counted, not an input fault
             return None
         assert name in INPUT_NAMES, (name, hex(m.arbitration_id))
         usable = status == E2EStatus.OK
@@ -304,40 +305,25 @@ class Script:
             inject.append(_msg(frames[i].arbitration_id, frames[i].data[:n]))
         self._around(inject)
 
-    def _unknown_id(self) -> int:
-        rng = self.rng
-        while True:
-            base = INPUT_IDS[int(rng.integers(0, len(INPUT_IDS)))]
-            choice = int(rng.integers(0, 3))
-            if choice == 0:  # neighbouring PGN (group extension), same source and priority
-                fid = base + (int(rng.integers(-8, 9)) << 8)
-            elif choice == 1:  # PF or EDP/DP changed
-                fid = base ^ (1 << int(rng.integers(16, 26)))
-            else:
-                fid = int(rng.integers(0, 1 << 29))
-            if dbm.j1939_fields(fid)[1] not in CODEC.by_pgn:
-                return fid
-
     def _ids(self) -> None:
         rng = self.rng
         payloads = self._input_frames()
         inject = []
         for _ in range(int(rng.integers(1, 5))):
             m = payloads[int(rng.integers(0, len(payloads)))]
-            what = int(rng.integers(0, 4))
+            what = int(rng.integers(0, 5))
             if what == 0:  # a state or preview PGN from another source address
                 base = INPUT_IDS[int(rng.integers(0, len(INPUT_IDS)))]
-                sa = int(rng.integers(0, 256))
-                if sa == (base & 0xFF):
-                    sa ^= 1
-                inject.append(_with_id(m, (base & ~0xFF) | sa))
+                inject.append(_with_id(m, other_source(rng, base)))
             elif what == 1:
-                inject.append(_msg(self._unknown_id(), rng.integers(0, 256, 8, dtype=np.uint8)))
+                inject.append(_msg(unknown_id(rng), rng.integers(0, 256, 8, dtype=np.uint8)))
             elif what == 2:  # an 11-bit id
                 inject.append(_msg(int(rng.integers(0, 0x800)),
                                    rng.integers(0, 256, 8, dtype=np.uint8), extended=False))
-            else:  # an unknown extended id with an input frame's payload
-                inject.append(_with_id(m, self._unknown_id()))
+            elif what == 3:  # an unknown extended id with an input frame's payload
+                inject.append(_with_id(m, unknown_id(rng)))
+            else:  # a status PGN (DamperStatus, ControllerStatus) from another source
+                inject.append(foreign_status(rng))
         k, parts = self.new_cycle()
         # a genuine frame again under another priority (J1939: same PGN and source = the same
         # message): a repeat of its alive counter
@@ -576,6 +562,7 @@ def test_daemon_process_survives_seeded_fuzz(vcan0, tmp_path, seed, filters):
     assert summary["stale_superseded"] <= script.bursts_extra
     assert summary["unknown_frames"] == model.counts["unknown_frames"]
     assert summary["own_id_frames"] == 0 and summary["tx_blocked"] == 0
+    assert summary["foreign_status_frames"] == model.counts["foreign_status"]
     assert summary["states"] == model.states
     assert summary["unanswered_states"] == model.unanswered
     n_answers = sum(v for m, v in summary["commands"].items() if m not in FAILSAFE_REQUESTS)
