@@ -161,33 +161,10 @@ RECORDER_RT_PRIORITY = RECORDER_PRIORITY
 PLANT_RT_PRIORITY = PLANT_PRIORITY
 
 
-def run_rig(params, excitation, *, interface: str = "virtual", channel: str | None = None,
-            controller: str = "passive", clock: str = "realtime",
-            daemon_overrides: dict[str, dict] | None = None, node_config=None,
-            kill_at: float | None = None, params_path: str | None = None,
-            realtime: bool = False) -> RigRun:
-    """Run plant node + daemon (+ recorder) on one channel. ``kill_at``: wall s after the plant
-    starts at which the daemon is killed (simulated SIGKILL). ``realtime``: SCHED_FIFO where
-    permitted, as the daemon has it (its loop and its solver process: controller.realtime's
-    LOOP_PRIORITY, SOLVER_PRIORITY), the plant node's
-    thread above them (:data:`PLANT_RT_PRIORITY`; restored after the run) and the recorder's
-    thread below (:data:`RECORDER_RT_PRIORITY`: it shares the GIL with both).
-    ``RigRun.extra["realtime"]`` says what was granted.
-
-    In lockstep the daemon's arrival-interval checks are relaxed and its solver is waited for
-    (see below): its answers depend on the states only and the bus run reproduces the offline
-    run within the wire quantisation."""
-    import os
-
-    from dbc.bus import open_bus
-    from hil.audit import audit_messages
-    from hil.candump import BusRecorder
-    from hil.plant_node import NodeConfig, PlantNode
-    from plant.damper_region import PassivityRegion
-
-    if channel is None:
-        channel = f"truck-hil-demo-{os.getpid()}-{time.monotonic_ns()}"
-    cfg = node_config or NodeConfig(clock=clock)
+def _rig_overrides(clock: str, daemon_overrides: dict[str, dict] | None,
+                   fifo: bool) -> dict[str, dict]:
+    """The demo daemon's config overrides for the plant's ``clock`` over the caller's
+    ``daemon_overrides`` (which win); ``fifo``: SCHED_FIFO asked for."""
     overrides = {k: dict(v) for k, v in (daemon_overrides or {}).items()}
     if clock == "realtime":
         # Plant node, daemon loop and recorder share one process and its GIL here, so the loop
@@ -210,9 +187,38 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
         overrides.setdefault("timing", {}).setdefault("max_state_age", 1.0)
         # With lockstep_plant the daemon also waits for its solver (testing.lockstep_solve_wait)
         # instead of the wall-clock deadline: its answers then depend on the states only.
-    rt: dict[str, Any] = {"asked": bool(realtime and clock == "realtime")}
-    if rt["asked"]:
+    if fifo:
         overrides.setdefault("realtime", {}).setdefault("sched_fifo", True)
+    return overrides
+
+
+def run_rig(params, excitation, *, interface: str = "virtual", channel: str | None = None,
+            controller: str = "passive", clock: str = "realtime",
+            daemon_overrides: dict[str, dict] | None = None, node_config=None,
+            kill_at: float | None = None, params_path: str | None = None,
+            realtime: bool = False) -> RigRun:
+    """Run plant node + daemon (+ recorder) on one channel. ``kill_at``: wall s after the plant
+    starts at which the daemon is killed (simulated SIGKILL). ``realtime``: SCHED_FIFO where
+    permitted, as the daemon has it (its loop and its solver process: controller.realtime's
+    LOOP_PRIORITY, SOLVER_PRIORITY), the plant node's thread above them
+    (:data:`PLANT_RT_PRIORITY`; restored after the run) and the recorder's thread below
+    (:data:`RECORDER_RT_PRIORITY`: it shares the GIL with both).
+    ``RigRun.extra["realtime"]`` says what was granted.
+
+    In lockstep the daemon's arrival-interval checks are relaxed and its solver is waited for
+    (see below): its answers depend on the states only and the bus run reproduces the offline
+    run within the wire quantisation."""
+    import os
+
+    from dbc.bus import open_bus
+    from hil.candump import BusRecorder
+    from hil.plant_node import NodeConfig, PlantNode
+
+    if channel is None:
+        channel = f"truck-hil-demo-{os.getpid()}-{time.monotonic_ns()}"
+    cfg = node_config or NodeConfig(clock=clock)
+    rt: dict[str, Any] = {"asked": bool(realtime and clock == "realtime")}
+    overrides = _rig_overrides(clock, daemon_overrides, rt["asked"])
     daemon = DaemonThread(interface, channel, controller, params_path, overrides)
     # the soak's recorder, frames kept in memory; real time: FIFO below the daemon (it shares
     # the GIL with plant and daemon, so ordinary load must not preempt it while it holds it)
@@ -244,16 +250,24 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
             recorder.stop()
             messages = recorder.messages
             plant_bus.shutdown()
-    # In lockstep the plant sends no new state before the answer (or lockstep_wait), so the
-    # newest state of a sequence is always the one answered, however long the answer took;
-    # in real time the daemon's age guarantee (dbc.sequence.ALIAS_CYCLES, the audit's default).
-    max_age = ALIAS_CYCLES * cfg.period if clock == "realtime" else 2.0 * cfg.lockstep_wait
-    audit = audit_messages(messages, PassivityRegion.from_params(params.dampers),
-                           max_age=max_age)
+    audit = _audit_run(messages, params, clock, cfg)
     rt["daemon_sched_fifo"] = bool((summary or {}).get("sched_fifo"))
     return RigRun(node=result, messages=messages, daemon=summary, audit=audit, wall_s=wall,
                   extra={"daemon_records": daemon.records, "daemon_skips": daemon.skips,
                          "channel": channel, "realtime": rt})
+
+
+def _audit_run(messages: list[can.Message], params, clock: str, cfg):
+    """The log audit of a run's frames, matched within the window its ``clock`` allows."""
+    from hil.audit import audit_messages
+    from plant.damper_region import PassivityRegion
+
+    # In lockstep the plant sends no new state before the answer (or lockstep_wait), so the
+    # newest state of a sequence is always the one answered, however long the answer took;
+    # in real time the daemon's age guarantee (dbc.sequence.ALIAS_CYCLES, the audit's default).
+    max_age = ALIAS_CYCLES * cfg.period if clock == "realtime" else 2.0 * cfg.lockstep_wait
+    return audit_messages(messages, PassivityRegion.from_params(params.dampers),
+                          max_age=max_age)
 
 
 def timing_from(run: RigRun) -> dict[str, Any]:
