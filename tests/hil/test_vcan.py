@@ -178,7 +178,7 @@ def test_runner_setup_failure_is_reported(runner_available):
 
 
 def test_uml_guest_scheduling_for_the_rig_unless_asked(runner_available):
-    """Inside UML (hil/vcan.py ``_init_script``): the guest's real-time throttling is off
+    """Inside UML (hil/uml_guest.py ``_init_script``): the guest's real-time throttling is off
     (``--rt-throttle`` keeps it) and ksoftirqd, which delivers vcan frames, runs SCHED_FIFO
     70 above the rig (``--softirq-priority 0`` leaves it at SCHED_OTHER)."""
     if runner.choose_mode() != "uml":
