@@ -205,12 +205,13 @@ def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcContro
     """Registry factory. design: None (design model from the loaded truck), a TruckParams
     (``--design-params FILE``), or a dict with optional keys 'design_params' (TruckParams),
     'preset' ('tuned' (default) or 'thesis'), 'settings' (MpcSettings, overrides the preset),
-    'time_budget_s' (float)."""
+    'time_budget_s' (float), 'preview' (PREVIEW_KINDS) with 'road_estimate' (ROAD_ESTIMATES,
+    attach_preview)."""
     if design is None or isinstance(design, TruckParams):
         return MpcController(params, design, solver=solver)
     if isinstance(design, dict):
         unknown = set(design) - {"design_params", "settings", "time_budget_s", "preset",
-                                 "preview"}
+                                 "preview", "road_estimate"}
         if unknown:
             raise ValueError(f"mpc design options: unknown key(s) {', '.join(sorted(unknown))}")
         preset = design.get("preset", "tuned")
@@ -221,33 +222,49 @@ def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcContro
                              settings=design.get("settings") or PRESETS[preset],
                              time_budget_s=design.get("time_budget_s"))
         if design.get("preview") is not None:
-            attach_preview(ctrl, design["preview"])
+            attach_preview(ctrl, design["preview"], design.get("road_estimate"))
         return ctrl
     raise ValueError(f"mpc design_params: expected TruckParams, dict or None, got {design!r}")
 
 
 PREVIEW_KINDS = ("oracle", "sensor", "wheelbase")
+# How the 'sensor' preview turns profiles into the road (docs/control.md, "Headroom"):
+# 'smoothed' the MAP road of controller/mpc/road_estimate.py, 'fused' the cell-wise mean of the
+# profiles (road_map.py).
+ROAD_ESTIMATES = ("smoothed", "fused")
+DEFAULT_ROAD_ESTIMATE = "fused"
 
 
-def attach_preview(ctrl: MpcController, kind: str) -> MpcController:
-    """Give ``ctrl`` (built with MpcSettings.preview_s > 0) its road source (road_map.py) and,
-    for 'oracle' and 'sensor', the preview sensor it expects on the truck
+def attach_preview(ctrl: MpcController, kind: str,
+                   road_estimate: str | None = None) -> MpcController:
+    """Give ``ctrl`` (built with MpcSettings.preview_s > 0) its road source (road_map.py,
+    road_estimate.py) and, for 'oracle' and 'sensor', the preview sensor it expects on the truck
     (``preview_sensor``: plant/params/preview_oracle.yaml, preview.yaml; offline runs attach it,
-    hil/offline.py)."""
+    hil/offline.py). road_estimate: ROAD_ESTIMATES, for 'sensor' (None: the default)."""
+    from controller.mpc.road_estimate import SmoothedPreview
     from controller.mpc.road_map import LookAheadPreview, WheelbasePreview
     from plant.preview import DEFAULT_PREVIEW, ORACLE_PREVIEW, load_preview
 
     if kind not in PREVIEW_KINDS:
         raise ValueError(f"mpc design options: preview must be one of "
                          f"{', '.join(PREVIEW_KINDS)}, got {kind!r}")
+    if road_estimate is not None and (road_estimate not in ROAD_ESTIMATES or kind != "sensor"):
+        raise ValueError(f"mpc design options: road_estimate must be one of "
+                         f"{', '.join(ROAD_ESTIMATES)}, with preview 'sensor'; got "
+                         f"{road_estimate!r} with preview {kind!r}")
     if not ctrl.formulation.n_preview:
         raise ValueError("mpc design options: preview needs settings with preview_s > 0")
     if kind == "wheelbase":
         ctrl.preview = WheelbasePreview(ctrl)
-    else:
+    elif kind == "oracle":
         ctrl.preview = LookAheadPreview(ctrl)
-        ctrl.preview_sensor = load_preview(ORACLE_PREVIEW if kind == "oracle"
-                                           else DEFAULT_PREVIEW)
+        ctrl.preview_sensor = load_preview(ORACLE_PREVIEW)
+    else:
+        ctrl.preview_sensor = sensor = load_preview(DEFAULT_PREVIEW)
+        if (road_estimate or DEFAULT_ROAD_ESTIMATE) == "smoothed":
+            ctrl.preview = SmoothedPreview(ctrl, sensor.height_noise)
+        else:
+            ctrl.preview = LookAheadPreview(ctrl)
     ctrl.name = f"mpc-{'oracle' if kind == 'oracle' else 'preview'}" + (
         "-wheelbase" if kind == "wheelbase" else "")
     return ctrl

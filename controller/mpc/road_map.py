@@ -192,8 +192,13 @@ class LookAheadPreview(_MapPreview):
         self.profiles = self.too_old = 0
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
+        self.map.advance(float(meas.t), float(meas.speed))
+        self.take_profile(meas)
+        return self._forces(meas, f)
+
+    def take_profile(self, meas: Measurement) -> None:
+        """Add ``meas.preview`` (add_profile) if it is a new, valid profile."""
         m = self.map
-        m.advance(float(meas.t), float(meas.speed))
         pv = getattr(meas, "preview", None)
         # a profile is new unless its heights are the last one's and its date is within
         # SAME_PROFILE_S of it (the daemon's wire re-dates one profile at every state, so its
@@ -206,9 +211,12 @@ class LookAheadPreview(_MapPreview):
             if s0 is None:
                 self.too_old += 1
             else:
-                m.write(s0, pv.ds, pv.heights, fuse=self.fuse)
+                self.add_profile(s0, pv.ds, pv.heights)
                 self.profiles += 1
-        return self._forces(meas, f)
+
+    def add_profile(self, s0: float, ds: float, heights: np.ndarray) -> None:
+        """Write a new profile measured at odometer s0 (m): heights (2, n) at s0 + j ds."""
+        self.map.write(s0, ds, heights, fuse=self.fuse)
 
 
 class WheelbasePreview(_MapPreview):
@@ -237,10 +245,18 @@ class WheelbasePreview(_MapPreview):
         self.w_front = np.zeros(2)  # last estimate of the front road forces, N
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
+        self.map.advance(float(meas.t), float(meas.speed))
+        self.observe(meas, f)
+        return self._forces(meas, f)
+
+    def observe(self, meas: Measurement, f: MpcFormulation) -> tuple[float, np.ndarray] | None:
+        """This cycle's front road estimate, written into the map (its odometer already at
+        meas.t): (s_mid (m), heights (2,) m) at the middle of the last cycle, None without one
+        (the first state, a non-finite one)."""
         m, ctrl = self.map, self.ctrl
         x = np.asarray(meas.x, dtype=float)
         u_prev_n = ctrl._u_prev / f.u_max  # u_{i-1}
-        m.advance(float(meas.t), float(meas.speed))
+        obs = None
         if self._xa_prev is not None and np.isfinite(x).all():
             pred = self.A1 @ self._xa_prev + self.Bp @ self._u_pp + self.Bc @ u_prev_n
             w = self.P @ (x - pred[:22])[11:22] * f.u_max  # N, the cycle's road forces
@@ -250,8 +266,8 @@ class WheelbasePreview(_MapPreview):
             if self._last is not None and s_mid > self._last[0]:
                 s0, h0 = self._last
                 m.write(s0, s_mid - s0, np.stack([h0, h], axis=1))
-            self._last = (s_mid, h)
+            self._last = obs = (s_mid, h)
         self._xa_prev = np.concatenate([x, ctrl._z[:f.nx - 22]]) if np.isfinite(x).all() \
             else None
         self._u_pp = u_prev_n.copy()
-        return self._forces(meas, f)
+        return obs
