@@ -373,14 +373,18 @@ def _commands(log) -> list:
 
 @pytest.mark.parametrize("seed", SEEDS, ids=[f"seed{s}" for s in SEEDS])
 def test_daemon_realtime_fuzz(vcan0, tmp_path, seed):
+    t0 = time.monotonic()
     script = Script(seed, daemon_limits())
+    phases = {"script": time.monotonic() - t0}
     rig = Rig(tmp_path, vcan0)
     bus = open_bus("socketcan", vcan0, can_filters=[{"can_id": 0x7FF, "can_mask": 0x7FF,
                                                      "extended": False}])
     try:
         with StallCanary(tmp_path / "canary.json") as canary:
+            t1 = time.monotonic()
             d = rig.start_daemon("mpc", config=CONFIG, filters=False)
             rig.start_recorder()
+            phases["start"] = time.monotonic() - t1
             sent = _sender(bus, script, lambda: d.poll() is None)
             time.sleep(0.5)  # the last answers on the bus, and some fail-safe frames
             alive = d.poll() is None
@@ -393,8 +397,10 @@ def test_daemon_realtime_fuzz(vcan0, tmp_path, seed):
         rig.close()
     err = (tmp_path / "daemon.err").read_text(errors="replace")
     rec = parse_summary((tmp_path / "recorder.err").read_text(errors="replace"))
+    t2 = time.monotonic()
     aud = audit_log(rig.log)
     a = aud.summary
+    phases["audit"] = time.monotonic() - t2
     answers = [r for r in aud.records if r.mode and r.mode not in FAILSAFE_REQUESTS
                and r.state_n is not None]
     active = [r for r in answers if r.mode == "ACTIVE"]
@@ -405,7 +411,8 @@ def test_daemon_realtime_fuzz(vcan0, tmp_path, seed):
           f"daemon: {summary.get('states')} states, {summary.get('commands')}, "
           f"{summary.get('unanswered_states')} unanswered, stale {summary.get('stale_skipped')};"
           f" audit: {a['answers']} answers ({len(active)} ACTIVE), {a['states']} states; "
-          f"recorder {rec}; {canary.report.describe() if canary.report else 'no canary'}")
+          f"recorder {rec}; {canary.report.describe() if canary.report else 'no canary'}; "
+          f"phases (s) {json.dumps({k: round(v, 1) for k, v in phases.items()})}")
 
     # -- alive, clean exit ------------------------------------------------------------------
     assert alive and "died_at" not in sent, err[-3000:]
