@@ -55,7 +55,6 @@ bounded by the soak's verdict.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Sequence
@@ -69,6 +68,7 @@ from dbc import database as dbm
 from dbc.codec import Codec, DamperMode
 from hil.faults import Fault
 from hil.plant_apply import HOW, EcuInputs, apply_rule
+from hil.plant_clock import TIMING_RING, NodeClock
 from hil.plant_config import CLOCKS, OUTPUTS, NodeConfig, NodeConfigError, steps
 from hil.plant_frames import (
     PreviewFrames,
@@ -96,8 +96,6 @@ __all__ = ["CLOCKS", "FAILSAFE_REQUEST_MODES", "HOW", "OUTPUTS", "PLANT_RECEIVE_
 # The only frames the damper ECU acts on: the kernel filter of its socket on SocketCAN
 # (dbc.rawcan), so the node is not woken for the states it sends itself or for status frames.
 PLANT_RECEIVE_IDS = ((dbm.ID_COMMAND, True),)
-# Cycles kept by the node's timing rings (busy, busy_cpu, send_lateness): 2^18, 22 min.
-TIMING_RING = 1 << 18
 
 
 def _forward(part: str, name: str, doc: str) -> Any:
@@ -168,26 +166,10 @@ class PlantNode:
         self._sticky_sat = np.zeros(4, dtype=bool)
         self._damper_mode = DamperMode.STARTUP
         self._t_sent: list[float] = []
-        self._t_prev_send = -math.inf  # monotonic s after the previous state's send
-        self._t0_wall = 0.0
-        self._wall_offset = 0.0  # s, time.time() - time.monotonic() at the start
         self.states_skipped = 0  # realtime: states not sent, later than skip_state_after
-        self.overruns = 0  # realtime: instants reached after their wall deadline
-        self.clock_slips = 0  # realtime: instants that re-based the clock (slip_after)
-        self.slip_s = 0.0  # s, realtime: total wall time the plant's clock slipped
-        self.max_lateness = 0.0  # s, realtime: worst wall lateness of an instant
         self.tx_errors = 0
         self.waits = 0.0  # lockstep: wall s spent waiting for commands
-        # wall s of work per control cycle (integration since the previous instant + this
-        # instant's bus work, waiting excluded): what the node needs of the period Ts; the
-        # same in CPU time of the node's thread (no preemption); realtime: s from an instant's
-        # deadline to its state on the bus (the jitter of the state stream the controller
-        # sees). Rings of the newest TIMING_RING cycles: a long run keeps bounded memory.
-        self.busy = Ring(TIMING_RING)
-        self.busy_cpu = Ring(TIMING_RING)
-        self.send_lateness = Ring(TIMING_RING)
-        self._t_exit: float | None = None
-        self._c_exit = 0.0
+        self.clock = NodeClock(self.cfg.period, self.cfg.slip_after)
 
     # -- the parts' state under the names drivers and tests read (hil/soak/node.py) -------
     records = _forward("matcher", "records", "the command records (hil/plant_matching.py)")
@@ -202,6 +184,14 @@ class PlantNode:
     previews_out_of_range = _forward("preview_out", "out_of_range",
                                      "profiles sent invalid (a height outside the DBC range)")
     _sensor_faults = _forward("sensor_out", "faults", 'outputs "sensors": the SensorFaults')
+    overruns = _forward("clock", "overruns", "realtime: instants reached late (> Ts / 2)")
+    clock_slips = _forward("clock", "clock_slips", "realtime: instants that re-based T0")
+    slip_s = _forward("clock", "slip_s", "s, realtime: total wall time the clock slipped")
+    max_lateness = _forward("clock", "max_lateness", "s, realtime: worst lateness")
+    busy = _forward("clock", "busy", "wall s of work per cycle (hil/plant_clock.py)")
+    busy_cpu = _forward("clock", "busy_cpu", "the same in thread CPU time")
+    send_lateness = _forward("clock", "send_lateness", "s, realtime: deadline to state sent")
+    _t_exit = _forward("clock", "t_exit", "monotonic s the previous instant ended")
     _exc_rows = _forward("sensor_out", "exc_rows",
                          'outputs "sensors": the excitation rows the sensors read (a driver of '
                          "segments sets its segment's)")
@@ -366,31 +356,14 @@ class PlantNode:
             self._status(s)
         if send and realtime and self.cfg.answer_wait:
             waited += self._yield_to_controller(n)
-        self._account_busy(waited)
+        self.clock.account(waited)
 
     def _await_instant(self, t_sim: float) -> tuple[float, float]:
-        """Realtime: sleep until the instant's wall deadline (or slip the clock after a stall,
-        ``slip_after``), then take what the kernel queued; returns (deadline, s slept)."""
-        cfg = self.cfg
-        due = self._t0_wall + t_sim
-        late = time.monotonic() - due
-        waited = 0.0
-        if late > 0.0:
-            self.overruns += late > 0.5 * cfg.period
-            if late > self.max_lateness:
-                self.max_lateness = late
-            if cfg.slip_after is not None and late > cfg.slip_after:
-                # the machine stalled us: continue from now (one late state, then the
-                # normal cadence) rather than burst the missed instants' states
-                self._t0_wall += late
-                due += late
-                self.clock_slips += 1
-                self.slip_s += late
-        else:
-            time.sleep(-late)
-            waited = -late
+        """Realtime: sleep until the instant (hil/plant_clock.py), then take what the kernel
+        queued; returns (its deadline, s slept)."""
+        inst = self.clock.reach(t_sim)
         self._drain(None)
-        return due, waited
+        return inst.due, inst.slept
 
     def _await_answer(self, m: int, send: bool) -> float:
         """Lockstep: wait for the answer to state m (only what is queued once no more states
@@ -415,29 +388,17 @@ class PlantNode:
             self.states_skipped += 1
             self.matcher.n_next = n + 1
             return 0.0
-        waited = self._keep_state_gap() if realtime and cfg.min_state_gap else 0.0
+        gap = cfg.min_state_gap if realtime else None
+        waited = self.clock.keep_gap(gap) if gap else 0.0
         t_sent = (self._send_sensors(n, k, s, t_sim) if self.sensors_mode
                   else self._send_state(n, k, s))
-        if realtime and cfg.min_state_gap:
-            self._t_prev_send = time.monotonic()
+        if gap:
+            self.clock.mark_send()
         if realtime:
-            self.send_lateness.append(t_sent - self._wall_offset - due)
+            self.clock.note_send(t_sent, due)
         if self.preview is not None:
             self._send_preview(t_sim)
         return waited
-
-    def _keep_state_gap(self) -> float:
-        """Realtime, ``min_state_gap``: never two states back to back. A late instant (not
-        late enough to slip) followed at once by the next one leaves the controller no moment
-        to read the first (a plant above the controller's priority would otherwise send both
-        before it runs; the controller then skips the older as superseded). Returns s slept."""
-        gap_min = self.cfg.min_state_gap
-        assert gap_min is not None
-        gap = time.monotonic() - self._t_prev_send
-        if gap >= gap_min:
-            return 0.0
-        time.sleep(gap_min - gap)
-        return gap_min - gap
 
     def _yield_to_controller(self, n: int) -> float:
         """Realtime, ``answer_wait``: receive until state n is answered (or answer_wait
@@ -449,15 +410,6 @@ class PlantNode:
         t_w = time.monotonic()
         self._receive_until_answered(n, t_w + wait, None)
         return time.monotonic() - t_w
-
-    def _account_busy(self, waited: float) -> None:
-        """The cycle's work since the previous instant's exit, waiting excluded (wall, CPU)."""
-        t_b = time.monotonic()
-        c_b = time.thread_time()
-        if self._t_exit is not None:
-            self.busy.append((t_b - self._t_exit) - waited)
-            self.busy_cpu.append(c_b - self._c_exit)
-        self._t_exit, self._c_exit = t_b, c_b
 
     # -- the run ----------------------------------------------------------------------------
     def prune(self, keep_from: int) -> list[CommandRecord]:
@@ -474,8 +426,7 @@ class PlantNode:
     def start_clock(self) -> None:
         """t = 0 of the run: ``start_delay`` from now (realtime), now (lockstep)."""
         realtime = self.cfg.clock == "realtime"
-        self._wall_offset = time.time() - time.monotonic()
-        self._t0_wall = time.monotonic() + (self.cfg.start_delay if realtime else 0.0)
+        self.clock.start(self.cfg.start_delay if realtime else 0.0)
 
     def run(self) -> NodeResult:
         """Integrate the whole load case with the bus in the loop; returns the result."""
