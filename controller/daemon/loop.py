@@ -44,7 +44,7 @@ from controller.daemon.wire import (
     Wire,
     log_due,
 )
-from controller.daemon.worker import ERROR, Answer, SolverWorker, ThreadWorker, WorkerError
+from controller.daemon.worker import ERROR, Answer, Worker, WorkerError
 from dbc.sequence import ANSWER_CYCLES
 from plant.damper_region import PassivityRegion
 from plant.params import TruckParams
@@ -103,7 +103,7 @@ class _Cycle:
 
     def __init__(self, now: float, t_arr: float, deadline: float, send_at: float, seq64: int,
                  rate_ref: tuple[np.ndarray | None, float | None], mode: W.Mode,
-                 worker: SolverWorker | ThreadWorker | None, rid: int | None, t_req: float,
+                 worker: Worker | None, rid: int | None, t_req: float,
                  v: np.ndarray, passive_u: np.ndarray) -> None:
         self.now, self.t_arr, self.deadline, self.send_at = now, t_arr, deadline, send_at
         self.seq64, self.rate_ref, self.mode, self.worker = seq64, rate_ref, mode, worker
@@ -121,7 +121,7 @@ class ControlLoop:
     """Owns the bus, the wire, the worker handle, the safety model and the watchdog."""
 
     def __init__(self, cfg: DaemonConfig, bus: can.BusABC, wire: Wire,
-                 worker: SolverWorker | ThreadWorker | None,
+                 worker: Worker | None,
                  params: TruckParams, log: JsonLog, clock: Callable[[], float] = time.monotonic
                  ) -> None:
         self.cfg, self.bus, self.wire, self.worker, self.log = cfg, bus, wire, worker, log
@@ -414,7 +414,7 @@ class ControlLoop:
             self.safety.record(cy.passive_u, self.clock())  # what was sent: the fallback
 
     def _await_answer(self, cy: _Cycle, ev: StateEvent,
-                      w: SolverWorker | ThreadWorker) -> Answer | None:
+                      w: Worker) -> Answer | None:
         """The solver's answer for this state by ``cy.send_at`` (requested now unless the
         speculative request already went out), or None: none in time, or one received after
         the cycle's deadline (discarded, as if it had not come)."""
@@ -615,7 +615,7 @@ class ControlLoop:
                           "superseded": superseded, "answered": answered, "newer": newer,
                           "v": np.asarray(ev.meas.damper_velocity, dtype=float)})
 
-    def _request(self, w: SolverWorker | ThreadWorker, seq64: int, meas: Measurement, send_at: float
+    def _request(self, w: Worker, seq64: int, meas: Measurement, send_at: float
                  ) -> tuple[int | None, float]:
         """Send one state to the solver; (request id or None if the pipe failed, send time).
         The anytime solver must stop early enough for its answer to cross the pipe and be
@@ -658,7 +658,7 @@ class ControlLoop:
         w.reap()  # a solver process killed by a restart, once it has exited (non-blocking)
         if now - self._last_restart < self.cfg.timing.worker_restart_after:
             return  # back off: at most one restart per worker_restart_after
-        dead = w._proc is not None and not w._proc.is_alive()
+        dead = w.dead
         hung = w.oldest_age(now) > self.cfg.timing.worker_restart_after
         if dead or hung:
             self._last_restart = now

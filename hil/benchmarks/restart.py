@@ -1,6 +1,6 @@
 """Solver process start and restart: forkserver vs spawn (controller.worker_start), same run.
 
-For each start method, one ``SolverWorker`` (controller/daemon/worker.py, the daemon's solver
+For each start method, one ``SolverWorker`` (controller/daemon/worker/process.py, the daemon's solver
 process) is started, then restarted ``--restarts`` times the way the daemon restarts a dead or
 hung solver (``restart()``: SIGKILL, start the next without waiting). Each figure is wall time
 from the call to the solver's READY (controller built and warmed up: the first cycle it can

@@ -36,11 +36,11 @@ def test_skipped_stale_states_keep_continuity_and_do_not_degrade():
 
 
 def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
-    """The loop fed state by state (no real-time pacing), the inline passive controller, and a
-    stall of 80 ms inside the loop thread between picking state ``stall_seq`` up (fresh)
-    and sending its answer (the first command encoding of that state sleeps)."""
-    import time
-
+    """The loop fed state by state on a simulated clock (one period per state), the inline
+    passive controller, and a stall of 80 ms inside the loop thread between picking state
+    ``stall_seq`` up (fresh) and sending its answer (the first command encoding of that state
+    moves the clock on). The frames carry no bus timestamp, so only the simulated clock dates
+    them: the outcome does not depend on the machine's speed."""
     import can
 
     from controller.daemon.config import load_config
@@ -67,7 +67,8 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
     wire = DbcWire()
     worker = make_worker(cfg, worker_spec(cfg))
     worker.start()
-    loop = ControlLoop(cfg, bus, wire, worker, PARAMS, JsonLog("error"))
+    clock = [1000.0]  # simulated monotonic time, s
+    loop = ControlLoop(cfg, bus, wire, worker, PARAMS, JsonLog("error"), clock=lambda: clock[0])
     answered, skipped = [], []
     loop.on_command = lambda msg, r: answered.append(r["seq64"])
     loop.on_skip = lambda r: skipped.append(r)
@@ -78,16 +79,15 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
     def slow_encode(forces, mode, seq, counter=None):
         if loop._seq64 == stall_seq and not stalled:
             stalled.append(True)
-            time.sleep(0.08)
+            clock[0] += 0.08
         return encode(forces, mode, seq, counter)
 
     wire.encode_command = slow_encode
     for frames in _states(stall_seq + 12, Codec()):
-        now = time.time()
+        clock[0] += cfg.timing.period
         for m in frames:
-            m.timestamp = now
-        t = loop.clock()
-        loop.on_frames(list(frames), t)
+            m.timestamp = 0.0
+        loop.on_frames(list(frames), clock[0])
     cmds = []
     while (m := listener.recv(0.2)) is not None:
         if m.arbitration_id == wire.command_id:

@@ -67,15 +67,11 @@ EXECUTORS: dict[str, Callable[[WorkerSpec], Worker]] = {SolverWorker.kind: Solve
                                                         InlineWorker.kind: InlineWorker}
 
 
-def make_worker(cfg, spec: WorkerSpec) -> SolverWorker | ThreadWorker:
-    """The solver executor of ``controller.executor`` (config.resolved_executor): the class
-    EXECUTORS names (the concrete type, which ControlLoop takes)."""
+def make_worker(cfg, spec: WorkerSpec) -> Worker:
+    """The solver executor of ``controller.executor`` (config.resolved_executor)."""
     from controller.daemon.config import resolved_executor
 
-    kind = resolved_executor(cfg)
-    if kind == "inline":
-        return InlineWorker(spec)
-    return ThreadWorker(spec) if kind == "thread" else SolverWorker(spec)
+    return EXECUTORS[resolved_executor(cfg)](spec)
 
 
 __all__ = [
