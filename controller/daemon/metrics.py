@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from controller.ring import Ring
+
 # Histogram buckets, s: fine around the 0.1-5 ms region of interest.
 BUCKETS: tuple[float, ...] = (5e-5, 1e-4, 2e-4, 3e-4, 5e-4, 7.5e-4, 1e-3, 1.5e-3, 2e-3, 3e-3,
                               4e-3, 5e-3, 7.5e-3, 1e-2, 2e-2, 5e-2)
@@ -34,25 +36,6 @@ class Histogram:
         self.counts[bisect.bisect_left(BUCKETS, x)] += 1
         self.sum += x
         self.n += 1
-
-
-class Ring:
-    """Last ``size`` values of one quantity (float64), written in place."""
-
-    def __init__(self, size: int) -> None:
-        self.buf = np.full(size, np.nan)
-        self.i = 0
-
-    def put(self, x: float) -> None:
-        self.buf[self.i % self.buf.shape[0]] = x
-        self.i += 1
-
-    def values(self) -> np.ndarray:
-        n = min(self.i, self.buf.shape[0])
-        if self.i <= self.buf.shape[0]:
-            return self.buf[:n].copy()
-        k = self.i % self.buf.shape[0]
-        return np.concatenate([self.buf[k:], self.buf[:k]])
 
 
 class Worst:
