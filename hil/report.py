@@ -284,6 +284,83 @@ def format_report(results: Mapping[str, Any]) -> str:
     return "\n\n".join(([note] if note else []) + parts) + "\n"
 
 
+
+# -- the true state against the estimate (evaluate --estimator kalman|both) ----------------------
+KEPT_METRICS = ("az_w_rms", "ax_w_rms")
+
+
+def kept_pct(true: Mapping[str, Any], est: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """{scenario: {controller: {metric: 100 x est change / true change}}} (KEPT_METRICS; None
+    where a change is missing or the true one is zero)."""
+    out: dict[str, dict[str, Any]] = {}
+    for scen, per in est.items():
+        for name, entry in per.items():
+            if name == PASSIVE or name not in true.get(scen, {}):
+                continue
+            row = {}
+            for m in KEPT_METRICS:
+                c_est = entry["change_pct"].get(m)
+                c_true = true[scen][name]["change_pct"].get(m)
+                row[m] = (None if c_est is None or c_true is None or c_true == 0
+                          else 100.0 * c_est / c_true)
+            out.setdefault(scen, {})[name] = row
+    return out
+
+
+def format_side_by_side(true: Mapping[str, Any], est: Mapping[str, Any]) -> str:
+    """One line per load case and controller: az_w, ax_w and the tyre forces' change against
+    passive on the true state and on the estimate, and the share kept."""
+    kept = kept_pct(true, est)
+
+    def f(v: Any) -> str:
+        if isinstance(v, list):
+            return "/".join(f(x) for x in v)
+        return "-" if v is None else f"{v:+.1f}"
+
+    def ci(entry: Mapping[str, Any], key: str) -> str:
+        c = entry.get("change_pct_ci95", {}).get(key) if "change_pct_ci95" in entry else None
+        return "" if c is None or isinstance(c, list) else f" +-{c:.1f}"
+
+    lines = ["", "True state (none) against the estimate (kalman): % change against passive; "
+             "kept = estimate / true x 100", ""]
+    head = (f"{'load case':<12} {'controller':<22} {'az_w true':>14} {'az_w est':>14} "
+            f"{'kept':>5} {'ax_w true':>14} {'ax_w est':>14} {'kept':>5}  tyre true | est")
+    lines += [head, "-" * len(head)]
+    for scen, per in kept.items():
+        for name, k in per.items():
+            t, e = true[scen][name], est[scen][name]
+            cells = []
+            for m in KEPT_METRICS:
+                cells += [f"{f(t['change_pct'].get(m)) + ci(t, m):>14}",
+                          f"{f(e['change_pct'].get(m)) + ci(e, m):>14}",
+                          f"{'-' if k[m] is None else format(k[m], '.0f'):>5}"]
+            tyre = (f"{f(t['change_pct'].get('tire_force_rms'))} | "
+                    f"{f(e['change_pct'].get('tire_force_rms'))}")
+            lines.append(f"{scen:<12} {name:<22} {' '.join(cells)}  {tyre}")
+    return "\n".join(lines) + "\n"
+
+
+def format_estimation_error(results: Mapping[str, Any]) -> str:
+    """One line per load case and controller: the estimate's error RMS / the true RMS per
+    state group (mean over the group's states; t >= t_start)."""
+    from hil.metrics import STATE_GROUPS
+
+    groups = list(STATE_GROUPS)
+    head = f"{'load case':<12} {'controller':<22} " + " ".join(f"{g[:12]:>12}" for g in groups)
+    lines = ["", "Estimation error RMS / true RMS per state group (mean over its states)", "",
+             head, "-" * len(head)]
+    for scen, per in results.items():
+        for name, entry in per.items():
+            err = entry.get("estimation_error") or {}
+            if not err:
+                continue
+            cells = []
+            for g in groups:
+                r = [x for x in err[g]["ratio"] if x == x]  # NaN: a state that never moved
+                cells.append(f"{sum(r) / len(r):>12.3f}" if r else f"{'-':>12}")
+            lines.append(f"{scen:<12} {name:<22} " + " ".join(cells))
+    return "\n".join(lines) + "\n"
+
 # -- plots ---------------------------------------------------------------------------------------
 TIME_SEGMENTS: dict[str, tuple[float, float]] = {  # s, like the thesis's Appendix A windows
     "random-road": (43.0, 48.0), "bump-single": (5.5, 10.5), "bump-double": (5.5, 10.5),

@@ -12,7 +12,15 @@ engine's overhead per run on 1 worker against the bare loop (goal: < 5 %), each 
 time (p50/p99/max over the repeats) in the bare loop and on each worker count, and whether
 every metric equals the bare loop's. Times: the fastest of ``--repeat``, measured interleaved,
 after one untimed warm-up run in this process (its imports; the workers pay theirs inside the
-engine's time).
+engine's time, in the cluster's start: hil/campaign/warmup.py).
+
+What the overhead counts: ``overhead_pct`` / ``overhead_per_run_s`` the engine's whole wall
+time on 1 worker (the cluster's start with the workers' imports and warm-up, the runs, the
+close) against the warm bare loop, the strictest figure, though start and close are paid once
+per campaign, not per run; ``overhead_running_pct`` without the start;
+``overhead_runs_only_pct`` without start and close: what each run costs more on the engine.
+``fixed_s`` is start plus close on 1 worker and ``runs_for_5pct`` the campaign size (runs of
+this length) from which the whole overhead, fixed cost included, is under 5 %.
 Meant for ``truck-hil bench campaign`` (hil/benchmarks/ protocol: add_arguments, run,
 format_report).
 """
@@ -54,6 +62,16 @@ def spread(times: Sequence[float | None]) -> dict[str, Any]:
         return {"n": 0, "p50_s": None, "p99_s": None, "max_s": None}
     return {"n": int(xs.size), "p50_s": float(np.percentile(xs, 50)),
             "p99_s": float(np.percentile(xs, 99)), "max_s": float(xs.max())}
+
+
+def runs_for_overhead(fixed_s: float, per_run_s: float, bare_run_s: float,
+                      share: float) -> int | None:
+    """Fewest runs n with (fixed_s + n per_run_s) / (n bare_run_s) < share; None if the
+    per-run overhead alone is not below it."""
+    margin = share * bare_run_s - per_run_s
+    if margin <= 0:
+        return None
+    return max(1, int(fixed_s / margin) + 1)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -126,6 +144,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         report["overhead_per_run_runs_only_s"] = (one["running_s"] - bare) / len(campaign.runs)
         report["overhead_runs_only_pct"] = 100.0 * (one["running_s"] / bare - 1.0)
         report["speedup_runs_only"] = one["running_s"] / most["running_s"]
+        # the fixed cost (start: worker processes, imports, warm-up; close) and the campaign
+        # size (runs of this length) from which it and the per-run overhead stay under 5 %
+        report["fixed_s"] = one["start_s"] + one["close_s"]
+        report["runs_for_5pct"] = runs_for_overhead(
+            report["fixed_s"], report["overhead_per_run_runs_only_s"],
+            bare / len(campaign.runs), 0.05)
         report["speedup"] = one["wall_s"] / most["wall_s"]
         report["speedup_workers"] = most["workers"]
     report["load_average_after"] = list(os.getloadavg())
@@ -165,6 +189,11 @@ def format_report(report: dict[str, Any]) -> str:
                      f"{report['speedup_runs_only']:.2f}x, overhead "
                      f"{report['overhead_per_run_runs_only_s'] * 1e3:.0f} ms a run, "
                      f"{report['overhead_runs_only_pct']:+.1f} %")
+        n5 = report["runs_for_5pct"]
+        lines.append(f"fixed cost on 1 worker (start, warm-up, close): {report['fixed_s']:.2f} s; "
+                     f"overhead under 5 % from "
+                     + ("- (the per-run overhead alone is 5 % or more)" if n5 is None
+                        else f"{n5} runs of this length"))
     return "\n".join(lines)
 
 

@@ -1,41 +1,45 @@
 """The campaign engine: every run is one Dask task; rows go to the results table as they finish.
 
-``execute_run(RunSpec)`` is the task: it builds the truck from the parameter text carried in
-the spec (so a worker on another machine needs the project installed, not the files), the load
-case, the controller, runs ``hil.offline.run_closed_loop`` and ``hil.metrics.compute_metrics``
-and returns one row. A run that raises becomes a row with status 'error' and the message.
+``execute_run(RunSpec)`` (hil/campaign/runner.py) is the task: it builds the truck from the
+parameter text carried in the spec, the load case and the controller, runs the closed loop and
+returns one row (status 'error' and the message if the run raises). ``run_serial`` and
+``run_in_process`` run the same function in this process.
 
 ``run_campaign`` sends the runs not yet in DIR to a Dask cluster: a new
 ``dask.distributed.LocalCluster`` on 127.0.0.1 with one single-threaded worker process per core
 by default, or an existing scheduler (``tcp://HOST:8786``). Dask reschedules the tasks of a
 worker that dies on another worker (up to ``distributed.scheduler.allowed-failures``, default 3);
 a run that exhausts that becomes a row with status 'error' (KilledWorker), so every run is
-accounted for.
+accounted for. Before the first task every worker warms up (hil/campaign/warmup.py: imports and
+one build of each controller), inside the cluster's start. The LocalCluster's workers start
+without Dask's ``MALLOC_TRIM_THRESHOLD_`` (local_cluster: it made every large numpy temporary
+an mmap and a round of page faults).
 """
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import functools
-import json
 import os
 import re
-import socket
 import subprocess
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from hil.campaign.spec import MPC_DEFAULT_PRESET, MPC_FAMILY, PASSIVE, Campaign, ParamsFile, RunSpec
-from hil.campaign.table import ResultStore, flatten_metrics
-
-DT_CTRL = 0.005  # s, controller period (thesis Ts), as hil.commands.simulate
-TAU_C = 0.005  # s, computational delay (thesis tau_c = Ts)
+from hil.campaign.runner import (  # noqa: F401 - the engine's names, re-exported
+    DT_CTRL,
+    TAU_C,
+    base_row,
+    build_controller,
+    execute_run,
+    run_in_process,
+    run_serial,
+)
+from hil.campaign.spec import Campaign
+from hil.campaign.table import ResultStore
 
 
 @functools.cache
@@ -55,110 +59,6 @@ def project_version() -> str:
         return version("truck-hil")
     except PackageNotFoundError:
         return "unknown"
-
-
-def _params(pf: ParamsFile) -> Any:
-    """TruckParams of a spec's parameter file (the loaded truck for None)."""
-    from plant.params import load_params
-    from plant.params.loader import params_from_dict
-
-    if pf.text is None:
-        return load_params()
-    import yaml
-
-    return params_from_dict(yaml.safe_load(pf.text), pf.name or "params")
-
-
-def build_controller(run: RunSpec, params: Any) -> Any:
-    """The run's controller from the registry, with its options, design model and weights."""
-    from controller.registry import make_controller
-
-    c = run.controller
-    design = None if run.design_params.text is None else _params(run.design_params)
-    if c.name in MPC_FAMILY:
-        opts: dict[str, Any] = dict(c.options)
-        if design is not None:
-            opts["design_params"] = design
-        if c.weights:
-            from controller.mpc.formulation import PRESETS
-
-            base = PRESETS[opts.get("preset", MPC_DEFAULT_PRESET.get(c.name, "tuned"))]
-            w: dict[str, Any] = {k: tuple(float(x) for x in v) if isinstance(v, list)
-                                 else float(v) for k, v in c.weights.items()}
-            opts["settings"] = replace(base, weights=replace(base.weights, **w))
-        if c.name == "mpc-c":
-            with _build_lock():
-                return make_controller(c.name, params, opts or None)
-        return make_controller(c.name, params, opts or None)
-    return make_controller(c.name, params, dict(c.options) if c.options else design)
-
-
-@contextlib.contextmanager
-def _build_lock() -> Iterator[None]:
-    """One C build at a time on this machine: the workers share the codegen cache in the temp
-    directory (controller/codegen/ctypes_controller.cached_build), which has no lock of its own."""
-    path = Path(tempfile.gettempdir()) / "truck-hil-campaign-codegen.lock"
-    with open(path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _worker_name() -> str:
-    try:
-        from distributed import get_worker
-
-        return str(get_worker().address)
-    except (ImportError, ValueError):
-        return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def base_row(run: RunSpec, campaign: str, version: str) -> dict[str, Any]:
-    """The axis columns of a run's row (no metrics)."""
-    c = run.controller
-    label = c.label if run.estimator == "none" else f"{c.label} [{run.estimator}]"
-    return {"key": run.key, "reference_key": run.reference().key, "campaign": campaign,
-            "controller": c.name, "label": label,
-            "options": json.dumps(c.options, sort_keys=True),
-            "weights": json.dumps(c.weights, sort_keys=True), "scenario": run.scenario,
-            "seed": run.seed, "road_class": run.road_class, "speed_kmh": run.speed,
-            "run_duration": run.duration, "params": run.params.name,
-            "params_sha256": run.params.sha256, "design_params": run.design_params.name,
-            "design_params_sha256": run.design_params.sha256, "version": version}
-
-
-def execute_run(run: RunSpec, campaign: str = "", version: str = "") -> dict[str, Any]:
-    """Run one simulation and return its row (status 'error' with the message if it raises)."""
-    from hil.metrics import compute_metrics
-    from hil.offline import PLANT_DT, run_closed_loop
-    from plant.scenarios import build_scenario
-
-    row = base_row(run, campaign, version)
-    t0 = time.perf_counter()
-    try:
-        params = _params(run.params)
-        exc = build_scenario(run.scenario, params, PLANT_DT, road_class=run.road_class or "B",
-                             speed_kmh=run.speed, seed=run.seed or 0, duration=run.duration)
-        if run.controller.name == PASSIVE:
-            tr = run_closed_loop(params, exc, None, dampers="passive")
-        else:
-            ctrl = build_controller(run, params)
-            source = None
-            if run.estimator == "kalman":
-                from controller.estimation.source import EstimatedStateSource
-
-                design = None if run.design_params.text is None else _params(run.design_params)
-                source = EstimatedStateSource(params, design=design, seed=run.seed or 0)
-            tr = run_closed_loop(params, exc, ctrl, dt_ctrl=DT_CTRL, tau_c=TAU_C,
-                                 seed=run.seed, state_source=source)
-        row.update(flatten_metrics(compute_metrics(tr)))
-        row.update(status="ok", error=None)
-    except Exception as err:  # noqa: BLE001 - the row records any failure of the run
-        row.update(status="error", error=f"{type(err).__name__}: {err}")
-    row.update(wall_time_s=time.perf_counter() - t0, worker=_worker_name())
-    return row
 
 
 class ProgressBar:
@@ -205,13 +105,19 @@ def local_cluster(n_workers: int | None = None) -> Any:
     """A LocalCluster on 127.0.0.1: n_workers (default: one per core) single-threaded worker
     processes, no dashboard (the scheduler's health/metrics HTTP server on 127.0.0.1, any port).
     """
+    import dask
     from distributed import LocalCluster
 
     n = n_workers or len(os.sched_getaffinity(0))
-    return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        scheduler_port=0, dashboard_address=None,
-                        scheduler_kwargs={"dashboard": False,
-                                          "dashboard_address": "127.0.0.1:0"})
+    # Dask sets MALLOC_TRIM_THRESHOLD_=65536 in its workers (to hand memory back to the OS);
+    # set at all, it stops glibc's adaptive mmap threshold, so every numpy temporary above
+    # 128 KiB is a fresh mmap: 2.5x the page faults of the same runs in the bare loop, +0.35 s
+    # system time over the bench's 20 runs. The runs hold little memory: glibc's default.
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                            host="127.0.0.1", scheduler_port=0, dashboard_address=None,
+                            scheduler_kwargs={"dashboard": False,
+                                              "dashboard_address": "127.0.0.1:0"})
 
 
 def check_engine_options(scheduler: str | None, workers: int | None) -> None:
@@ -268,9 +174,14 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
                 raise RuntimeError(f"the Dask scheduler {scheduler} has no worker after "
                                    f"{connect_timeout:g} s (start some: docs/campaign.md)"
                                    ) from exc
+            if todo:
+                from hil.campaign.warmup import WarmUp
+
+                client.register_plugin(WarmUp(todo))  # every worker, before the first task
             nworkers = len(client.scheduler_info(n_workers=-1)["workers"])
             start_s = time.perf_counter() - t0
             bar = ProgressBar(len(todo), stream) if progress and todo else None
+            threads = _Threads(client)
             futures = {client.submit(execute_run, r, campaign.name, version,
                                      key=f"run-{r.key}", pure=False): r for r in todo}
             n_done = 0
@@ -286,10 +197,8 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
                 rows[run.key] = row
                 n_done += 1
                 failed += row["status"] != "ok"
-                if bar is not None:
-                    assigned = sum(len(v) for v in client.processing().values())
-                    running = min(assigned, sum(client.nthreads().values()))
-                    bar.show(n_done, running, failed)
+                if bar is not None:  # all submitted: the rest runs as far as threads allow
+                    bar.show(n_done, min(len(todo) - n_done, threads.count()), failed)
                 if on_row is not None:
                     on_row(row, client)
             if bar is not None:
@@ -305,8 +214,16 @@ def run_campaign(campaign: Campaign, out: str | Path, *, scheduler: str | None =
                           nworkers, address, {"start_s": start_s, "close_s": close_s})
 
 
-def run_serial(runs: Sequence[RunSpec], campaign: str = "") -> list[dict[str, Any]]:
-    """The same runs in this process one after another (the bare loop the engine is
-    measured against)."""
-    version = project_version()
-    return [execute_run(r, campaign, version) for r in runs]
+class _Threads:
+    """The cluster's worker threads for the progress bar, asked of the scheduler at most once a
+    second (a round trip per finished run before)."""
+
+    def __init__(self, client: Any, every_s: float = 1.0) -> None:
+        self.client, self.every_s = client, every_s
+        self.t, self.n = -float("inf"), 0
+
+    def count(self) -> int:
+        now = time.monotonic()
+        if now - self.t >= self.every_s:
+            self.t, self.n = now, sum(self.client.nthreads().values())
+        return self.n

@@ -104,6 +104,8 @@ class RunSpec:
     speed in km/h; duration in s after the 5 s settling (None: the load case's own).
     estimator: 'none' (the controller sees the true state) or 'kalman' (the estimate,
     controller/estimation/source.py, sensor seed = the road seed or 0).
+    sensor_seed: the estimator's sensor-noise seed when it is not the road's (plain ``truck-hil
+    evaluate --seed N`` seeds the sensors of every load case with N); None: the road seed or 0.
     """
 
     controller: ControllerVariant
@@ -115,6 +117,7 @@ class RunSpec:
     params: ParamsFile
     design_params: ParamsFile
     estimator: str = "none"
+    sensor_seed: int | None = None
 
     @property
     def is_reference(self) -> bool:
@@ -122,9 +125,13 @@ class RunSpec:
 
     def inputs(self) -> dict[str, Any]:
         """The inputs that determine the result (the label and file names do not; the
-        estimator only when it is not 'none', so the keys of true-state runs stay as they were)."""
+        estimator only when it is not 'none' and the sensor seed only when given, so the keys of
+        runs without them stay as they were)."""
         ref = self.is_reference
-        est = {} if ref or self.estimator == "none" else {"estimator": self.estimator}
+        est: dict[str, Any] = ({} if ref or self.estimator == "none"
+                               else {"estimator": self.estimator})
+        if not ref and self.sensor_seed is not None:
+            est["sensor_seed"] = self.sensor_seed
         return {**est, "controller": self.controller.name,
                 "options": {} if ref else self.controller.options,
                 "weights": {} if ref else self.controller.weights,

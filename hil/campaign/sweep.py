@@ -53,12 +53,12 @@ def sweep_spec(values: Sequence[float], solver: str = "ipm", preset: str = "thes
 def road_duration(campaign: Campaign) -> float:
     """Length (s) after the settling of the campaign's random road, as the load case builds it
     (ValueError for a road it cannot build)."""
-    from hil.campaign.engine import _params
+    from hil.campaign.runner import params_of
     from hil.offline import PLANT_DT
     from plant.scenarios import build_scenario
 
     run = campaign.runs[0]
-    exc = build_scenario(run.scenario, _params(run.params), PLANT_DT,
+    exc = build_scenario(run.scenario, params_of(run.params), PLANT_DT,
                          road_class=run.road_class or "B", speed_kmh=run.speed,
                          seed=run.seed or 0, duration=run.duration)
     return float(exc.t[-1] - exc.t_start)

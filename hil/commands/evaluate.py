@@ -13,7 +13,9 @@ tables or, with --json, one JSON object {"<scenario>": {"<controller>": {...}}}.
 LocalCluster with one worker process per core, or --scheduler), each controller paired with the
 passive truck on its own seed; the tables give the mean and ±95 % CI over the seeds, the JSON
 keeps "metrics" and "change_pct" as means and adds "change_pct_ci95" (half-widths) and "seeds".
-Without --seeds the one road of --seed runs in this process, as before.
+Without --seeds the one road of --seed runs on the same engine in this process
+(hil/evaluation.py: the engine's runs, their trajectories kept for --plots and the estimation
+error).
 
 Reference rows: active-lq (the ideal active actuator, run on plant dampers="active" because the
 controller declares it) is the physical bound; every entry gets "headroom_share_pct", its az_w
@@ -47,12 +49,19 @@ from hil.commands.simulate import (
     guarded,
     load_truck,
     plots,
-    run_scenario,
 )
+from hil.evaluation import (  # noqa: F401 - evaluate's library names, importable here
+    KEPT_METRICS,
+    add_estimation_error,
+    kept_pct,
+    load_case_results,
+    run_load_case,
+    trajectories,
+)
+from hil.report import format_estimation_error, format_side_by_side
 from plant.scenarios import SCENARIOS
 
 ESTIMATOR_CHOICES = ("none", "kalman", "both")
-KEPT_METRICS = ("az_w_rms", "ax_w_rms")
 
 
 def _controllers(name: str) -> list[str]:
@@ -105,7 +114,7 @@ def _over_seeds(args: argparse.Namespace, controllers: list[str], scenarios: lis
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from hil.report import add_headroom_shares, scenario_results
+    from hil.report import add_headroom_shares
 
     params, design = load_truck(args)
     controllers = _controllers(args.controller)
@@ -119,20 +128,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     progress = Progress(len(scenarios) * (1 + len(ests) * len(controllers)))
     by_est: dict[str, dict[str, Any]] = {e: {} for e in ests}
     for scen in scenarios:
+        done = run_load_case(scen, controllers, params, design, args, ests, progress,
+                             sim.backend())
+        true = done["none"]  # the passive truck always, the controllers with "none"
         if "none" in ests:
-            trajs = run_scenario(scen, controllers, params, design, args, progress)
-        else:
-            trajs = run_scenario(scen, [], params, design, args, progress)  # passive only
-        if "none" in ests:
-            by_est["none"][scen] = scenario_results(trajs)
-            plots(trajs, scen, args.plots, progress)
+            by_est["none"][scen] = load_case_results(true)
+            plots(trajectories(true), scen, args.plots, progress)
         if "kalman" in ests:
-            est_trajs = {PASSIVE: trajs[PASSIVE],
-                         **run_estimated(scen, controllers, params, design, args, progress)}
-            by_est["kalman"][scen] = add_estimation_error(scenario_results(est_trajs),
-                                                          est_trajs)
+            est = {PASSIVE: true[PASSIVE], **done.get("kalman", {})}
+            by_est["kalman"][scen] = add_estimation_error(load_case_results(est),
+                                                          trajectories(est))
             if args.estimator == "kalman":
-                plots(est_trajs, scen, args.plots, progress)
+                plots(trajectories(est), scen, args.plots, progress)
     for res in by_est.values():
         add_headroom_shares(res)
     if args.estimator == "both":
@@ -144,125 +151,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_estimation_error(results: dict[str, Any], trajs: dict[str, Any]) -> dict[str, Any]:
-    """Set ``estimation_error`` (hil.metrics.estimation_error: per state group, error RMS,
-    true RMS and their ratio) on every estimated run's entry (in place; returned)."""
-    from hil.metrics import estimation_error
-
-    for name, tr in trajs.items():
-        if name != PASSIVE and name in results:
-            results[name]["estimation_error"] = estimation_error(tr.extra, tr.t_start)
-    return results
-
-
-def format_estimation_error(results: dict[str, Any]) -> str:
-    """One line per load case and controller: the estimate's error RMS / the true RMS per
-    state group (mean over the group's states; t >= t_start)."""
-    from hil.metrics import STATE_GROUPS
-
-    groups = list(STATE_GROUPS)
-    head = f"{'load case':<12} {'controller':<22} " + " ".join(f"{g[:12]:>12}" for g in groups)
-    lines = ["", "Estimation error RMS / true RMS per state group (mean over its states)", "",
-             head, "-" * len(head)]
-    for scen, per in results.items():
-        for name, entry in per.items():
-            err = entry.get("estimation_error") or {}
-            if not err:
-                continue
-            cells = []
-            for g in groups:
-                r = [x for x in err[g]["ratio"] if x == x]  # NaN: a state that never moved
-                cells.append(f"{sum(r) / len(r):>12.3f}" if r else f"{'-':>12}")
-            lines.append(f"{scen:<12} {name:<22} " + " ".join(cells))
-    return "\n".join(lines) + "\n"
-
-
 def _estimators(args: argparse.Namespace) -> list[str]:
     return ["none", "kalman"] if args.estimator == "both" else [args.estimator]
-
-
-def run_estimated(scenario: str, controllers: list[str], params: Any, design: Any,
-                  args: argparse.Namespace, progress: Progress | None = None
-                  ) -> dict[str, Any]:
-    """Every controller (not the passive truck) on one load case on the estimated state:
-    {name: Trajectory} (run_scenario's runs with an EstimatedStateSource seeded by --seed)."""
-    from controller.base import actuator_of
-    from controller.estimation.source import EstimatedStateSource
-    from plant.scenarios import build_scenario
-
-    run_closed_loop, make_controller, _, dt = sim._backend()
-    try:
-        exc = build_scenario(scenario, params, dt, road_class=args.road_class,
-                             speed_kmh=args.speed, seed=args.seed, duration=args.duration)
-    except ValueError as err:
-        raise CommandError(str(err)) from err
-    out: dict[str, Any] = {}
-    for name in [c for c in controllers if c != PASSIVE]:
-        if progress is not None:
-            progress.show(f"{scenario} / {name} (estimate)")
-        try:
-            ctrl = make_controller(name, params, design_params=design)
-        except (KeyError, ValueError) as err:
-            raise CommandError(f"controller {name!r}: {err}") from err
-        src = EstimatedStateSource(params, design=design, seed=args.seed)
-        tr = run_closed_loop(params, exc, ctrl, dampers=actuator_of(ctrl), dt_ctrl=sim.DT_CTRL,
-                             tau_c=sim.TAU_C, state_source=src)
-        tr.scenario, tr.controller = scenario, name
-        out[name] = tr
-        if progress is not None:
-            progress.step(f"{scenario} / {name} (estimate)")
-    return out
-
-
-def kept_pct(true: dict[str, Any], est: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """{scenario: {controller: {metric: 100 x est change / true change}}} (KEPT_METRICS; None
-    where a change is missing or the true one is zero)."""
-    out: dict[str, dict[str, Any]] = {}
-    for scen, per in est.items():
-        for name, entry in per.items():
-            if name == PASSIVE or name not in true.get(scen, {}):
-                continue
-            row = {}
-            for m in KEPT_METRICS:
-                c_est = entry["change_pct"].get(m)
-                c_true = true[scen][name]["change_pct"].get(m)
-                row[m] = (None if c_est is None or c_true is None or c_true == 0
-                          else 100.0 * c_est / c_true)
-            out.setdefault(scen, {})[name] = row
-    return out
-
-
-def format_side_by_side(true: dict[str, Any], est: dict[str, Any]) -> str:
-    """One line per load case and controller: az_w, ax_w and the tyre forces' change against
-    passive on the true state and on the estimate, and the share kept."""
-    kept = kept_pct(true, est)
-
-    def f(v: Any) -> str:
-        if isinstance(v, list):
-            return "/".join(f(x) for x in v)
-        return "-" if v is None else f"{v:+.1f}"
-
-    def ci(entry: dict[str, Any], key: str) -> str:
-        c = entry.get("change_pct_ci95", {}).get(key) if "change_pct_ci95" in entry else None
-        return "" if c is None or isinstance(c, list) else f" +-{c:.1f}"
-
-    lines = ["", "True state (none) against the estimate (kalman): % change against passive; "
-             "kept = estimate / true x 100", ""]
-    head = (f"{'load case':<12} {'controller':<22} {'az_w true':>14} {'az_w est':>14} "
-            f"{'kept':>5} {'ax_w true':>14} {'ax_w est':>14} {'kept':>5}  tyre true | est")
-    lines += [head, "-" * len(head)]
-    for scen, per in kept.items():
-        for name, k in per.items():
-            t, e = true[scen][name], est[scen][name]
-            cells = []
-            for m in KEPT_METRICS:
-                cells += [f"{f(t['change_pct'].get(m)) + ci(t, m):>14}",
-                          f"{f(e['change_pct'].get(m)) + ci(e, m):>14}",
-                          f"{'-' if k[m] is None else format(k[m], '.0f'):>5}"]
-            tyre = (f"{f(t['change_pct'].get('tire_force_rms'))} | "
-                    f"{f(e['change_pct'].get('tire_force_rms'))}")
-            lines.append(f"{scen:<12} {name:<22} {' '.join(cells)}  {tyre}")
-    return "\n".join(lines) + "\n"
 
 
 def _emit_both(true: dict[str, Any], est: dict[str, Any], args: argparse.Namespace) -> None:

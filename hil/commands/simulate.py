@@ -16,39 +16,32 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from hil import evaluation
+from hil.campaign.runner import DT_CTRL, TAU_C, Backend  # noqa: F401 - the commands' names
+from hil.evaluation import BadInput
 from hil.progress import Progress
-from plant.params import load_params
-from plant.params.loader import ParamsError, TruckParams
+from plant.params.loader import TruckParams
 from plant.road import ROAD_CLASSES
-from plant.scenarios import SCENARIOS, build_scenario
+from plant.scenarios import SCENARIOS
 from plant.trajectory import Trajectory
 
 PASSIVE = "passive"
-DEFAULT_DT = 0.001  # s, fallback grid if neither hil.offline nor plant.truck states a DT
-DT_CTRL = 0.005  # s, controller period (thesis: Ts = 1/200 s)
-TAU_C = 0.005  # s, computational delay (thesis: tau_c = Ts)
-
-
-class CommandError(Exception):
-    """Bad user input: printed on stderr, exit code 2."""
+CommandError = BadInput  # bad user input: printed on stderr, exit code 2
 
 
 def _backend() -> tuple[Callable[..., Trajectory], Callable[..., Any], Sequence[str], float]:
-    """(run_closed_loop, make_controller, CONTROLLERS, dt): the plant and controller registry."""
-    try:
-        import hil.offline as offline
-        from controller.registry import CONTROLLERS, make_controller
-    except ImportError as exc:  # the plant/registry are written in parallel (issue 2)
-        raise RuntimeError(f"offline closed loop not available: {exc}") from exc
-    dt: Any = getattr(offline, "PLANT_DT", getattr(offline, "DT", None))
-    if dt is None:
-        try:
-            from plant import truck
+    """(run_closed_loop, make_controller, CONTROLLERS, dt): what the runs call (tests put a
+    fake here) and the plant's sample interval."""
+    from hil.offline import PLANT_DT
 
-            dt = getattr(truck, "DT", DEFAULT_DT)
-        except ImportError:
-            dt = DEFAULT_DT
-    return offline.run_closed_loop, make_controller, tuple(CONTROLLERS), float(dt)
+    be, names = evaluation.backend()
+    return be.run_closed_loop, be.make_controller, names, PLANT_DT
+
+
+def backend() -> Backend:
+    """_backend's closed loop and factories for the engine's runs (hil.evaluation)."""
+    run_closed_loop, make_controller, _, _ = _backend()
+    return Backend(run_closed_loop, make_controller)
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,43 +60,17 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_truck(args: argparse.Namespace) -> tuple[TruckParams, TruckParams | None]:
-    """(plant params, design params or None); ParamsError -> CommandError."""
-    try:
-        params = load_params(args.params)
-        design = load_params(args.design_params) if args.design_params else None
-    except ParamsError as exc:
-        raise CommandError(str(exc)) from exc
-    return params, design
+    """(plant params, design params or None) of --params / --design-params."""
+    return evaluation.load_truck(args.params, args.design_params)
 
 
 def run_scenario(scenario: str, controllers: Sequence[str], params: TruckParams,
                  design: TruckParams | None, args: argparse.Namespace,
                  progress: Progress | None = None) -> dict[str, Trajectory]:
-    """Run the passive reference and every controller on one load case: {name: Trajectory}."""
-    from controller.base import actuator_of
-
-    run_closed_loop, make_controller, _, dt = _backend()
-    try:
-        exc = build_scenario(scenario, params, dt, road_class=args.road_class,
-                             speed_kmh=args.speed, seed=args.seed, duration=args.duration)
-    except ValueError as err:
-        raise CommandError(str(err)) from err
-    trajs: dict[str, Trajectory] = {}
-    for name in [PASSIVE] + [c for c in controllers if c != PASSIVE]:
-        if progress is not None:
-            progress.show(f"{scenario} / {name}")
-        try:
-            ctrl = make_controller(name, params, design_params=design)
-        except (KeyError, ValueError) as err:
-            raise CommandError(f"controller {name!r}: {err}") from err
-        # the passive truck, else the damper the controller declares (active-lq: active)
-        dampers = "passive" if name == PASSIVE else actuator_of(ctrl)
-        tr = run_closed_loop(params, exc, ctrl, dampers=dampers, dt_ctrl=DT_CTRL, tau_c=TAU_C)
-        tr.scenario, tr.controller = scenario, name
-        trajs[name] = tr
-        if progress is not None:
-            progress.step(f"{scenario} / {name}")
-    return trajs
+    """The passive truck and every controller on one load case, on the campaign engine in
+    this process (hil.evaluation.run_scenario): {name: Trajectory}."""
+    return evaluation.run_scenario(scenario, controllers, params, design, args, progress,
+                                   backend())
 
 
 def emit(results: dict[str, Any], args: argparse.Namespace) -> None:
