@@ -144,64 +144,64 @@ class TruckGeometry:
         return -sum((el.c * np.outer(el.d, el.d) for el in self.elements), np.zeros((ND, ND)))
 
 
-def build_geometry(p: TruckParams) -> TruckGeometry:
-    """Assemble bodies, mass matrix, elements and static preloads from the parameters."""
-    g = p.gravity
-    L = p.geometry.wheelbase
-    ch, cab, tr, fa, ra = p.chassis, p.cab, p.trailer, p.front_axle, p.rear_axle
-    ht, xt = ch.cog_height, ch.cog_x
-    h5, x5 = p.geometry.fifth_wheel_height, p.geometry.fifth_wheel_x
-    z0 = np.zeros(ND)
+def _chassis_y_at(p: TruckParams, h: float, roll: str) -> np.ndarray:
+    """Lateral displacement row of a chassis point at height ``h`` (m) under its half's roll."""
+    return -(h - p.chassis.cog_height) * _e(roll)
 
-    def chassis_y_at(h: float, roll: str) -> np.ndarray:
-        return -(h - ht) * _e(roll)
 
-    bodies: list[Body] = []
-    # Chassis: one body in heave/pitch carrying both roll inertias (front, rear halves).
+def _tractor_bodies(p: TruckParams) -> tuple[Body, Body, list[Body], Body]:
+    """Chassis front/rear halves (one body in heave/pitch carrying both roll inertias), the two
+    axles (rolling about their roll centres) and the cab on its mounts."""
+    ch, cab, fa, ra = p.chassis, p.cab, p.front_axle, p.rear_axle
+    ht, xt, z0 = ch.cog_height, ch.cog_x, np.zeros(ND)
     chassis_f = Body("chassis_front", ch.mass, ch.front_roll_inertia, ch.pitch_inertia, xt, ht,
                      xt, _e("zt"), _e("theta_t"), _e("phi_tf"), ht, z0, _e("theta_t"),
                      ht, z0, _e("phi_tf"), 0)
     chassis_r = Body("chassis_rear", 0.0, ch.rear_roll_inertia, 0.0, xt, ht,
                      xt, _e("zt"), _e("theta_t"), _e("phi_tr"), ht, z0, _e("theta_t"),
                      ht, z0, _e("phi_tr"), 0)
-    bodies += [chassis_f, chassis_r]
-    sh = p.suspension
     rc = {"front": ch.roll_center_height_front, "rear": ch.roll_center_height_rear}
     axles = []
     for tag, ax, x_ax, zn, pn, roll in (("front", fa, 0.0, "z12", "phi12", "phi_tf"),
-                                         ("rear", ra, L, "z34", "phi34", "phi_tr")):
-        b = Body(f"{tag}_axle", ax.mass, ax.roll_inertia, 0.0, x_ax, ax.wheel_radius,
-                 x_ax, _e(zn), z0, _e(pn), ht, z0, _e("theta_t"),
-                 rc[tag], chassis_y_at(rc[tag], roll), _e(pn), 0)
-        axles.append(b)
-    bodies += axles
+                                         ("rear", ra, p.geometry.wheelbase, "z34", "phi34",
+                                          "phi_tr")):
+        axles.append(Body(f"{tag}_axle", ax.mass, ax.roll_inertia, 0.0, x_ax, ax.wheel_radius,
+                          x_ax, _e(zn), z0, _e(pn), ht, z0, _e("theta_t"),
+                          rc[tag], _chassis_y_at(p, rc[tag], roll), _e(pn), 0))
     hcm = cab.mount_height
     cab_b = Body("cab", cab.mass, cab.roll_inertia, cab.pitch_inertia, cab.cog_x, cab.cog_height,
                  cab.cog_x, _e("zc"), _e("theta_c"), _e("phi_c"),
                  hcm, (hcm - ht) * _e("theta_t"), _e("theta_c"),
-                 hcm, chassis_y_at(hcm, "phi_tf"), _e("phi_c"), 0)
-    bodies.append(cab_b)
+                 hcm, _chassis_y_at(p, hcm, "phi_tf"), _e("phi_c"), 0)
+    return chassis_f, chassis_r, axles, cab_b
+
+
+def _trailer_bodies(p: TruckParams, chassis_f: Body) -> tuple[Body, list[Body], np.ndarray]:
+    """The semitrailer on the fifth wheel and its three axles; also the axles' x (m)."""
+    tr, ht = p.trailer, p.chassis.cog_height
+    h5, x5 = p.geometry.fifth_wheel_height, p.geometry.fifth_wheel_x
     kp_z = chassis_f.point(x5, 0.0, h5)[2]
     kp_x = (h5 - ht) * _e("theta_t")
-    kp_y = chassis_y_at(h5, "phi_tr")
+    kp_y = _chassis_y_at(p, h5, "phi_tr")
     trailer = Body("semitrailer", tr.sprung_mass, tr.roll_inertia, tr.pitch_inertia,
                    x5 + tr.kingpin_to_cog, tr.cog_height,
                    x5, kp_z, _e("theta_s"), _e("phi_s"), h5, kp_x, _e("theta_s"),
                    h5, kp_y, _e("phi_s"), 1)
-    bodies.append(trailer)
     hrs = tr.roll_center_height
     x_taxles = x5 + tr.kingpin_to_axles + tr.axle_spacing * np.array([-1.0, 0.0, 1.0])
     t_axles = []
     for k, xk in enumerate(x_taxles):
-        zn, pn = f"z_a{k + 1}", f"phi_a{k + 1}"
         ry = trailer.point(xk, 0.0, hrs)[1]
-        b = Body(f"trailer_axle_{k + 1}", tr.axle_mass, tr.axle_roll_inertia, 0.0, xk,
-                 fa.wheel_radius, xk, _e(zn), z0, _e(pn), h5, kp_x, _e("theta_s"),
-                 hrs, ry, _e(pn), 1)
-        t_axles.append(b)
-    bodies += t_axles
+        t_axles.append(Body(f"trailer_axle_{k + 1}", tr.axle_mass, tr.axle_roll_inertia, 0.0, xk,
+                            p.front_axle.wheel_radius, xk, _e(f"z_a{k + 1}"), np.zeros(ND),
+                            _e(f"phi_a{k + 1}"), h5, kp_x, _e("theta_s"),
+                            hrs, ry, _e(f"phi_a{k + 1}"), 1))
+    return trailer, t_axles, x_taxles
 
-    # Mass matrix: translational energy of every CoG in x, y, z plus rotational energy.
+
+def _mass_and_gravity(bodies: list[Body], g: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mass matrix (translational energy of every CoG in x, y, z plus rotational energy) and
+    the generalised gravity force, N."""
     M = np.zeros((ND, ND))
     G = np.zeros(ND)
     for b in bodies:
@@ -209,12 +209,21 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
         M += b.mass * J.T @ J
         M += b.roll_inertia * np.outer(b.ph_z, b.ph_z) + b.pitch_inertia * np.outer(b.th_z, b.th_z)
         G += -g * b.mass * J[2]
+    return M, G
 
-    # Linear force elements.
+
+def _tractor_elements(p: TruckParams, chassis_f: Body, chassis_r: Body,
+                      axles: list[Body]) -> list[Element]:
+    """Axle springs (per side) and anti-roll bars, the frame's torsion, the cab mounts and the
+    fifth wheel's roll stiffness."""
+    ch, cab, sh = p.chassis, p.cab, p.suspension
+    ht, L = ch.cog_height, p.geometry.wheelbase
     els: list[Element] = []
     for tag, ax, b, x_ax, roll, kk, kroll in (
-            ("front", fa, axles[0], 0.0, "phi_tf", sh.front_stiffness, sh.front_roll_stiffness),
-            ("rear", ra, axles[1], L, "phi_tr", sh.rear_stiffness, sh.rear_roll_stiffness)):
+            ("front", p.front_axle, axles[0], 0.0, "phi_tf", sh.front_stiffness,
+             sh.front_roll_stiffness),
+            ("rear", p.rear_axle, axles[1], L, "phi_tr", sh.rear_stiffness,
+             sh.rear_roll_stiffness)):
         chassis = chassis_f if roll == "phi_tf" else chassis_r
         for side, y in (("l", ax.spring_spacing / 2), ("r", -ax.spring_spacing / 2)):
             d = chassis.point(x_ax, y, ht)[2] - b.point(x_ax, y, ax.wheel_radius)[2]
@@ -227,7 +236,7 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
         els.append(Element(f"{tag}_rollbar", _e(roll) - b.ph_z, k_bar, c_bar, "rollbar"))
     els.append(Element("frame_torsion", _e("phi_tf") - _e("phi_tr"), ch.torsion_stiffness,
                        ch.torsion_damping, "torsion"))
-    cab_under = chassis_f.point(cab.cog_x, 0.0, hcm)[2]
+    cab_under = chassis_f.point(cab.cog_x, 0.0, cab.mount_height)[2]
     els.append(Element("cab_heave", _e("zc") - cab_under, cab.heave_stiffness, cab.heave_damping,
                        "cab"))
     els.append(Element("cab_roll", _e("phi_c") - _e("phi_tf"), cab.roll_stiffness,
@@ -236,9 +245,18 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
                        cab.pitch_damping, "cab"))
     els.append(Element("fifth_wheel_roll", _e("phi_s") - _e("phi_tr"),
                        p.geometry.fifth_wheel_roll_stiffness, 0.0, "fifth"))
+    return els
+
+
+def _trailer_elements(p: TruckParams, trailer: Body, t_axles: list[Body],
+                      x_taxles: np.ndarray) -> list[Element]:
+    """The trailer axles' air springs (per side) and anti-roll bars."""
+    tr, sh = p.trailer, p.suspension
+    hrs = tr.roll_center_height
+    els: list[Element] = []
     for k, (b, xk) in enumerate(zip(t_axles, x_taxles, strict=True)):
         for side, y in (("l", tr.spring_spacing / 2), ("r", -tr.spring_spacing / 2)):
-            d = trailer.point(xk, y, hrs)[2] - b.point(xk, y, fa.wheel_radius)[2]
+            d = trailer.point(xk, y, hrs)[2] - b.point(xk, y, p.front_axle.wheel_radius)[2]
             els.append(Element(f"trailer{k + 1}_spring_{side}", d, tr.suspension_stiffness / 2,
                                tr.suspension_damping / 2, "trailer"))
         k_bar = tr.roll_stiffness - tr.suspension_stiffness / 2 * 2 * (tr.spring_spacing / 2) ** 2
@@ -247,31 +265,41 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
         c_bar = 2.0 * sh.roll_damping_ratio * np.sqrt(tr.roll_stiffness * tr.axle_roll_inertia)
         els.append(Element(f"trailer{k + 1}_rollbar", _e("phi_s") - b.ph_z, k_bar, c_bar,
                            "trailer_rollbar"))
+    return els
 
-    # Tyres (vertical, one-sided) at the wheel centre lines.
-    t = p.tires
-    tire_rows, tire_k, tire_c, tire_long, tire_lat = [], [], [], [], []
-    for b, ax, kt, ct in ((axles[0], fa, t.front_stiffness, t.front_damping),
-                          (axles[1], ra, t.rear_stiffness, t.rear_damping)):
-        for y in (ax.track_width / 2, -ax.track_width / 2):
-            J = b.point(b.x_cg, y, 0.0)
-            tire_rows.append(J[2])
-            tire_long.append(J[0])
-            tire_k.append(kt)
-            tire_c.append(ct)
-        tire_lat.append(b.point(b.x_cg, 0.0, 0.0)[1])
-    for b in t_axles:
-        for y in (tr.track_width / 2, -tr.track_width / 2):
-            J = b.point(b.x_cg, y, 0.0)
-            tire_rows.append(J[2])
-            tire_long.append(J[0])
-            tire_k.append(t.trailer_stiffness)
-            tire_c.append(t.trailer_damping)
-        tire_lat.append(b.point(b.x_cg, 0.0, 0.0)[1])
-    tire_d = np.array(tire_rows)
 
-    # Static preloads: G + sum_e d_e f0_e + sum_tyres d_t f_t = 0, with the trailer axle group
-    # load-equalising (interconnected air springs: equal spring force on each axle per side).
+@dataclass(frozen=True)
+class _Tyres:
+    d: np.ndarray  # (10, ND) vertical rows at the wheel centre lines
+    k: np.ndarray  # (10,) N/m
+    c: np.ndarray  # (10,) N*s/m
+    long_d: np.ndarray  # (10, ND) longitudinal rows
+    lat_d: np.ndarray  # (5, ND) lateral rows, one per axle
+
+
+def _tyres(p: TruckParams, axles: list[Body], t_axles: list[Body]) -> _Tyres:
+    """The vertical (one-sided) tyres at the wheel centre lines, left then right per axle."""
+    t, tr = p.tires, p.trailer
+    groups = [(axles[0], p.front_axle.track_width, t.front_stiffness, t.front_damping),
+              (axles[1], p.rear_axle.track_width, t.rear_stiffness, t.rear_damping)]
+    groups += [(b, tr.track_width, t.trailer_stiffness, t.trailer_damping) for b in t_axles]
+    rows, ks, cs, longs, lats = [], [], [], [], []
+    for b, track, kt, ct in groups:
+        for y in (track / 2, -track / 2):
+            J = b.point(b.x_cg, y, 0.0)
+            rows.append(J[2])
+            longs.append(J[0])
+            ks.append(kt)
+            cs.append(ct)
+        lats.append(b.point(b.x_cg, 0.0, 0.0)[1])
+    return _Tyres(np.array(rows), np.array(ks), np.array(cs), np.array(longs), np.array(lats))
+
+
+def _static_preloads(els: list[Element], tire_d: np.ndarray,
+                     G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Element and tyre preloads (N) of the static equilibrium G + sum_e d_e f0_e + sum_t d_t
+    f_t = 0, with the trailer axle group load-equalising (interconnected air springs: equal
+    spring force on each axle per side)."""
     D = np.column_stack([el.d for el in els] + list(tire_d))
     names = [el.name for el in els]
     eq_rows = []
@@ -287,27 +315,36 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
     resid = A @ f0 - rhs
     if np.max(np.abs(resid)) > 1e-6 * np.max(np.abs(G)):
         raise ValueError("static equilibrium has no solution (check the geometry parameters)")
-    element_f0, tire_f0 = f0[: len(els)], f0[len(els):]
+    return f0[: len(els)], f0[len(els):]
 
-    # Tractor damper points and bump stops.
-    damper_rows = []
-    for b, ax, x_ax, chassis in ((axles[0], fa, 0.0, chassis_f), (axles[1], ra, L, chassis_r)):
+
+def _damper_rows(p: TruckParams, chassis_f: Body, chassis_r: Body,
+                 axles: list[Body]) -> np.ndarray:
+    """(4, ND) deflection rows of the tractor dampers FL, FR, RL, RR (chassis minus axle)."""
+    rows = []
+    for b, ax, x_ax, chassis in ((axles[0], p.front_axle, 0.0, chassis_f),
+                                 (axles[1], p.rear_axle, p.geometry.wheelbase, chassis_r)):
         for y in (ax.damper_spacing / 2, -ax.damper_spacing / 2):
-            damper_rows.append(chassis.point(x_ax, y, ht)[2] - b.point(x_ax, y, ax.wheel_radius)[2])
-    damper_d = np.array(damper_rows)
-    rattle_lo = -np.array([sh.rattle_compression_front] * 2 + [sh.rattle_compression_rear] * 2)
-    rattle_hi = np.full(4, sh.rattle_extension)
+            rows.append(chassis.point(x_ax, y, p.chassis.cog_height)[2]
+                        - b.point(x_ax, y, ax.wheel_radius)[2])
+    return np.array(rows)
 
-    # Whole-unit masses and CoGs (yaw plane).
+
+def _unit_masses(bodies: list[Body]) -> tuple[float, float, float, float]:
+    """Tractor and trailer masses (kg) and CoG x (m behind the front axle), yaw plane."""
     tractor = [b for b in bodies if b.unit == 0]
-    trailer_bodies = [b for b in bodies if b.unit == 1]
+    trailer = [b for b in bodies if b.unit == 1]
     m1 = sum(b.mass for b in tractor)
-    m2 = sum(b.mass for b in trailer_bodies)
+    m2 = sum(b.mass for b in trailer)
     x1 = sum(b.mass * b.x_cg for b in tractor) / m1
-    x2 = sum(b.mass * b.x_cg for b in trailer_bodies) / m2
+    x2 = sum(b.mass * b.x_cg for b in trailer) / m2
+    return m1, m2, x1, x2
 
-    # d'Alembert forces: -m a_x at each CoG (x rows); -m a_y(x_b) at each CoG (y rows) with
-    # a_y(x_b) = a_unit + dr_unit/dt * (x_unit - x_b) (x_b behind the front axle).
+
+def _inertial_forces(bodies: list[Body], x1: float, x2: float) -> tuple[np.ndarray, np.ndarray]:
+    """d'Alembert forces: -m a_x at each CoG (x rows); -m a_y(x_b) at each CoG (y rows) with
+    a_y(x_b) = a_unit + dr_unit/dt * (x_unit - x_b) (x_b behind the front axle); the lateral
+    columns are (a_1, dr_1/dt, a_2, dr_2/dt)."""
     inertial_long = np.zeros(ND)
     inertial_lat = np.zeros((ND, 4))
     for b in bodies:
@@ -317,9 +354,14 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
         col = 2 * b.unit
         inertial_lat[:, col] += -b.mass * J[1]
         inertial_lat[:, col + 1] += -b.mass * J[1] * (xu - b.x_cg)
+    return inertial_long, inertial_lat
 
-    lc = xt - cab.cog_x
-    measure_q = np.array([
+
+def _measure_rows(p: TruckParams, damper_d: np.ndarray) -> np.ndarray:
+    """Rows of the measured displacements: the four damper deflections, cab heave, roll and
+    pitch relative to the chassis, frame twist, front-axle heave and roll, rear-axle heave."""
+    lc = p.chassis.cog_x - p.cab.cog_x
+    return np.array([
         *damper_d,
         _e("zt") - lc * _e("theta_t") - _e("zc"),
         _e("phi_c") - _e("phi_tf"),
@@ -327,15 +369,34 @@ def build_geometry(p: TruckParams) -> TruckGeometry:
         _e("phi_tf") - _e("phi_tr"),
         _e("z12"), _e("phi12"), _e("z34"),
     ])
+
+
+def build_geometry(p: TruckParams) -> TruckGeometry:
+    """Assemble bodies, mass matrix, elements and static preloads from the parameters."""
+    cab, sh = p.cab, p.suspension
+    chassis_f, chassis_r, axles, cab_b = _tractor_bodies(p)
+    trailer, t_axles, x_taxles = _trailer_bodies(p, chassis_f)
+    bodies = [chassis_f, chassis_r, *axles, cab_b, trailer, *t_axles]
+    M, G = _mass_and_gravity(bodies, p.gravity)
+    els = (_tractor_elements(p, chassis_f, chassis_r, axles)
+           + _trailer_elements(p, trailer, t_axles, x_taxles))
+    tyres = _tyres(p, axles, t_axles)
+    element_f0, tire_f0 = _static_preloads(els, tyres.d, G)
+    damper_d = _damper_rows(p, chassis_f, chassis_r, axles)
+    rattle_lo = -np.array([sh.rattle_compression_front] * 2 + [sh.rattle_compression_rear] * 2)
+    rattle_hi = np.full(4, sh.rattle_extension)
+    m1, m2, x1, x2 = _unit_masses(bodies)
+    inertial_long, inertial_lat = _inertial_forces(bodies, x1, x2)
     off = np.array([cab.bpillar_dx, cab.bpillar_dy, cab.bpillar_dz])
     bp_xb = cab.cog_x - cab.bpillar_dx
     bpillar = cab_b.point(bp_xb, cab.bpillar_dy, cab.cog_height + cab.bpillar_dz)
     return TruckGeometry(
         bodies=tuple(bodies), mass=M, gravity_force=G, elements=tuple(els),
-        element_f0=element_f0, tire_d=tire_d, tire_k=np.array(tire_k), tire_c=np.array(tire_c),
-        tire_f0=tire_f0, tire_lat_d=np.array(tire_lat), tire_long_d=np.array(tire_long),
+        element_f0=element_f0, tire_d=tyres.d, tire_k=tyres.k, tire_c=tyres.c,
+        tire_f0=tire_f0, tire_lat_d=tyres.lat_d, tire_long_d=tyres.long_d,
         damper_d=damper_d, rattle_lo=rattle_lo, rattle_hi=rattle_hi,
         bump_gain=sh.bumpstop_stiffness / (2.0 * sh.bumpstop_engagement),
-        inertial_long=inertial_long, inertial_lat=inertial_lat, measure_q=measure_q,
-        bpillar=bpillar, bpillar_offset=off, bpillar_xb=bp_xb, x_tractor_cog=x1,
-        x_trailer_cog=x2, m_tractor=m1, m_trailer=m2, m_total=m1 + m2)
+        inertial_long=inertial_long, inertial_lat=inertial_lat,
+        measure_q=_measure_rows(p, damper_d), bpillar=bpillar, bpillar_offset=off,
+        bpillar_xb=bp_xb, x_tractor_cog=x1, x_trailer_cog=x2, m_tractor=m1, m_trailer=m2,
+        m_total=m1 + m2)
