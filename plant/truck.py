@@ -88,6 +88,41 @@ def _ended_at(k: int, s: np.ndarray, S: np.ndarray, CMD: np.ndarray, k_cmd: int,
     CMD[k_cmd:k + 1] = cmd
     return RawRun(states=S[:k + 1].copy(), commands=CMD[:k + 1].copy(), rows=rows[:k + 1])
 
+@dataclass
+class _HeldCommands:
+    """The commands of a run, one row per sample, written as they change: rows before ``k``
+    are final, ``cmd`` is held from sample ``k`` on."""
+
+    commands: np.ndarray  # (n, 4) N
+    k: int
+    cmd: np.ndarray  # (4,) N
+
+
+def _rk4_step(f, s: np.ndarray, r0: np.ndarray, rm: np.ndarray, r1: np.ndarray,
+              h: float) -> tuple[np.ndarray, np.ndarray]:
+    """One classical RK4 step of ``h`` s from state s with the inputs at its start, midpoint
+    and end: (the third-order dense output at theta = 1/2 from the step's own stages, the
+    state at the end)."""
+    k1 = f(s, r0)
+    k2 = f(s + 0.5 * h * k1, rm)
+    k3 = f(s + 0.5 * h * k2, rm)
+    k4 = f(s + h * k3, r1)
+    k23 = k2 + k3
+    return s + h / 24.0 * (5.0 * k1 + 4.0 * k23 - k4), s + h / 6.0 * (k1 + 2.0 * k23 + k4)
+
+
+def _rk4_half_step(f, s: np.ndarray, r0: np.ndarray, r1: np.ndarray, h: float) -> np.ndarray:
+    """The state after one RK4 step of h/2 from the sample with inputs r0 to the next (r1),
+    the midpoint input averaged (a run's final half step on an odd grid)."""
+    hh = 0.5 * h
+    em = 0.5 * (r0 + r1)
+    k1 = f(s, r0)
+    k2 = f(s + 0.5 * hh * k1, em)
+    k3 = f(s + 0.5 * hh * k2, em)
+    k4 = f(s + hh * k3, r1)
+    return s + hh / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+
+
 class TruckPlant:
     """Tractor-semitrailer plant with four semi-active (or passive, or ideal active) tractor
     dampers (``dampers``: one of plant.damper.DAMPER_MODES)."""
@@ -445,90 +480,75 @@ class TruckPlant:
         # commands held per sample, written as they change (one slice per change, in the
         # step's own time): building them from a list of changes at the end cost ~3 ms per
         # 30 s of 5 ms commands, a burst at every segment switch of a real-time plant node
-        CMD = np.empty((n, 4))
-        k_cmd, cmd = 0, self._cmd.copy()  # the command held from sample k_cmd on
-        h2, h6, h24 = 0.5 * h, h / 6.0, h / 24.0
+        held = _HeldCommands(np.empty((n, 4)), 0, self._cmd.copy())
         last = n - 1
         k = 0
-        use_affine = (affine and self.mode == "passive" and hook is None and not lateral
-                      and not braking and last >= 2)
-        if use_affine:
-            PT, (W0, Wm, W1, u_const) = self._affine_rk4(h, rows)
-            n_s = N_PLANT_STATES
-            chk = slice(2 * n_s, PT.shape[1])
-            chunk = 128
-            j = chunk
-            # Preallocated buffers: fresh large temporaries cost page faults on this VM.
-            buf = np.empty((chunk, PT.shape[1]))
-            tmp = np.empty_like(buf)
-            r_buf = np.empty((chunk, rows.shape[1]))
-            while k + 2 <= last:
-                if j == chunk:  # constants of the next `chunk` steps (cache-sized)
-                    m = min(chunk, (last - k) // 2)
-                    Uc, T, R = buf[:m], tmp[:m], r_buf[:m]
-                    R[...] = rows[k:k + 2 * m:2]
-                    np.matmul(R, W0, out=Uc)
-                    R[...] = rows[k + 1:k + 2 * m:2]
-                    Uc += np.matmul(R, Wm, out=T)
-                    R[...] = rows[k + 2:k + 2 * m + 1:2]
-                    Uc += np.matmul(R, W1, out=T)
-                    Uc += u_const
-                    j = 0
-                S[k] = s
-                X = s @ PT
-                X += Uc[j]
-                if X[chk].min() > 0.0:
-                    S[k + 1] = X[n_s:2 * n_s]
-                    s = X[:n_s]
-                else:
-                    em = rows[k + 1]
-                    k1 = f(s, rows[k])
-                    k2 = f(s + h2 * k1, em)
-                    k3 = f(s + h2 * k2, em)
-                    k4 = f(s + h * k3, rows[k + 2])
-                    k23 = k2 + k3
-                    S[k + 1] = s + h24 * (5.0 * k1 + 4.0 * k23 - k4)
-                    s = s + h6 * (k1 + 2.0 * k23 + k4)
-                k += 2
-                j += 1
+        if (affine and self.mode == "passive" and hook is None and not lateral
+                and not braking and last >= 2):
+            k, s = self._affine_steps(rows, h, f, s, S)
         while k + 2 <= last:
-            if hook is not None:
-                before = self._cmd
-                end = hook(k, s)
-                if self._cmd is not before:
-                    CMD[k_cmd:k] = cmd
-                    k_cmd, cmd = k, self._cmd.copy()
-                if end:
-                    return _ended_at(k, s, S, CMD, k_cmd, cmd, rows)
+            if hook is not None and self._run_hook(hook, k, s, held):
+                return _ended_at(k, s, S, held.commands, held.k, held.cmd, rows)
             S[k] = s
-            em = rows[k + 1]
-            k1 = f(s, rows[k])
-            k2 = f(s + h2 * k1, em)
-            k3 = f(s + h2 * k2, em)
-            k4 = f(s + h * k3, rows[k + 2])
-            k23 = k2 + k3
-            S[k + 1] = s + h24 * (5.0 * k1 + 4.0 * k23 - k4)  # RK4 dense output at theta = 1/2
-            s = s + h6 * (k1 + 2.0 * k23 + k4)
+            S[k + 1], s = _rk4_step(f, s, rows[k], rows[k + 1], rows[k + 2], h)
             k += 2
-        if hook is not None:
-            before = self._cmd
-            end = hook(k, s)
-            if self._cmd is not before:
-                CMD[k_cmd:k] = cmd
-                k_cmd, cmd = k, self._cmd.copy()
-            if end:
-                return _ended_at(k, s, S, CMD, k_cmd, cmd, rows)
+        if hook is not None and self._run_hook(hook, k, s, held):
+            return _ended_at(k, s, S, held.commands, held.k, held.cmd, rows)
         S[k] = s
         if k < last:  # odd number of intervals: one final half step, midpoint input averaged
-            hh = 0.5 * h
-            em = 0.5 * (rows[k] + rows[k + 1])
-            k1 = f(s, rows[k])
-            k2 = f(s + 0.5 * hh * k1, em)
-            k3 = f(s + 0.5 * hh * k2, em)
-            k4 = f(s + hh * k3, rows[k + 1])
-            S[k + 1] = s + hh / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
-        CMD[k_cmd:] = cmd
-        return RawRun(states=S, commands=CMD, rows=rows)
+            S[k + 1] = _rk4_half_step(f, s, rows[k], rows[k + 1], h)
+        held.commands[held.k:] = held.cmd
+        return RawRun(states=S, commands=held.commands, rows=rows)
+
+    def _run_hook(self, hook: Hook, k: int, s: np.ndarray, held: _HeldCommands) -> bool:
+        """Call the hook at integration point k; a command it set is held from sample k on
+        (the one held before is written out up to k). True: the run ends at k."""
+        before = self._cmd
+        end = hook(k, s)
+        if self._cmd is not before:
+            held.commands[held.k:k] = held.cmd
+            held.k, held.cmd = k, self._cmd.copy()
+        return bool(end)
+
+    def _affine_steps(self, rows: np.ndarray, h: float, f, s: np.ndarray,
+                      S: np.ndarray) -> tuple[int, np.ndarray]:
+        """The affine path of :meth:`simulate` (passive dampers, no hook): each 2-sample step in
+        closed form while every tyre is in contact and no stop near (one matrix product), else
+        a full RK4 step. Fills S up to the returned k; returns (k, state at k)."""
+        last = rows.shape[0] - 1
+        k = 0
+        PT, (W0, Wm, W1, u_const) = self._affine_rk4(h, rows)
+        n_s = N_PLANT_STATES
+        chk = slice(2 * n_s, PT.shape[1])
+        chunk = 128
+        j = chunk
+        # Preallocated buffers: fresh large temporaries cost page faults on this VM.
+        buf = np.empty((chunk, PT.shape[1]))
+        tmp = np.empty_like(buf)
+        r_buf = np.empty((chunk, rows.shape[1]))
+        while k + 2 <= last:
+            if j == chunk:  # constants of the next `chunk` steps (cache-sized)
+                m = min(chunk, (last - k) // 2)
+                Uc, T, R = buf[:m], tmp[:m], r_buf[:m]
+                R[...] = rows[k:k + 2 * m:2]
+                np.matmul(R, W0, out=Uc)
+                R[...] = rows[k + 1:k + 2 * m:2]
+                Uc += np.matmul(R, Wm, out=T)
+                R[...] = rows[k + 2:k + 2 * m + 1:2]
+                Uc += np.matmul(R, W1, out=T)
+                Uc += u_const
+                j = 0
+            S[k] = s
+            X = s @ PT
+            X += Uc[j]
+            if X[chk].min() > 0.0:
+                S[k + 1] = X[n_s:2 * n_s]
+                s = X[:n_s]
+            else:
+                S[k + 1], s = _rk4_step(f, s, rows[k], rows[k + 1], rows[k + 2], h)
+            k += 2
+            j += 1
+        return k, s
 
     def _start(self, exc: Excitation, state0: np.ndarray | None):
         """Initial state (checked), the derivative for this excitation and its (lateral,
