@@ -86,7 +86,34 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
         return plant.trajectory(excitation, raw, controller="passive",
                                 extra={"controller_time_s": np.zeros(0),
                                        "controller_t": np.zeros(0)})
-    # Two excitation samples per RK4 step when the timing allows it, else one (plant/truck.py).
+    if controller is None:
+        raise ValueError(f"dampers={dampers!r} needs a controller (or use dampers='passive')")
+    sub, n_ctrl, n_delay = control_grid(dt, dt_ctrl, tau_c)
+    controller.reset()
+    seeder = getattr(controller, "seed", None)
+    if seed is not None and callable(seeder):
+        seeder(seed)
+    if state_source is not None:
+        state_source.start(plant, excitation, sub * dt, n_ctrl, n_delay)
+    if preview is None:  # the preview sensor the controller expects (None: none)
+        preview = getattr(controller, "preview_sensor", None)
+    hook = _ControlHook(plant, excitation, controller, n_ctrl, n_delay, state_source,
+                        sensor_for(preview, excitation))
+    raw = plant.simulate(excitation, hook=hook, sub=sub)
+    extra: dict[str, Any] = {"controller_time_s": np.asarray(hook.times),
+                             "controller_t": np.asarray(hook.t_cmd)}
+    if seed is not None:
+        extra["seed"] = np.asarray(seed)
+    if state_source is not None:
+        extra.update(state_source.extra())
+    return plant.trajectory(excitation, raw, controller=getattr(controller, "name", "none"),
+                            extra=extra)
+
+
+def control_grid(dt: float, dt_ctrl: float, tau_c: float) -> tuple[int, int, int]:
+    """(samples per RK4 step, samples per control period, samples of command delay) for an
+    excitation of step ``dt`` s: two samples per RK4 step when the timing allows it (the
+    period and delay whole numbers of RK4 steps, plant/truck.py), else one."""
     try:
         if 2 * dt > STEP_MAX * (1 + 1e-9):
             raise ValueError("two samples per RK4 step would exceed STEP_MAX")
@@ -99,50 +126,49 @@ def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Con
         n_delay = _steps(tau_c, dt, "tau_c")
     if n_ctrl < 1:
         raise ValueError(f"dt_ctrl = {dt_ctrl:g} s must be at least the plant step {dt:g} s")
-    if controller is None:
-        raise ValueError(f"dampers={dampers!r} needs a controller (or use dampers='passive')")
-    name = getattr(controller, "name", "none")
-    times: list[float] = []
-    t_cmd: list[float] = []
-    controller.reset()
-    seeder = getattr(controller, "seed", None)
-    if seed is not None and callable(seeder):
-        seeder(seed)
-    pending: deque[tuple[int, np.ndarray | None]] = deque()
-    t, speed = excitation.t, excitation.speed
-    seq = 0
-    if state_source is not None:
-        state_source.start(plant, excitation, sub * dt, n_ctrl, n_delay)
-    if preview is None:  # the preview sensor the controller expects (None: none)
-        preview = getattr(controller, "preview_sensor", None)
-    sensor = sensor_for(preview, excitation)
+    return sub, n_ctrl, n_delay
 
-    def hook(k: int, s: np.ndarray) -> None:
-        nonlocal seq
-        if state_source is not None:
-            state_source.sample(k, s)
-        if k % n_ctrl == 0:
-            meas = plant.measure(s, t=float(t[k]), speed=float(speed[k]), seq=seq)
-            if state_source is not None:
-                meas = state_source.measure(k, meas)
-            if sensor is not None:
-                meas.preview = sensor.latest(float(t[k]))
-            seq += 1
-            t0 = time.perf_counter()
-            cmd = controller.command(meas)
-            times.append(time.perf_counter() - t0)
-            t_cmd.append(float(t[k]))
-            pending.append((k + n_delay, None if cmd is None else np.asarray(cmd, float)))
-            if state_source is not None:
-                state_source.commanded(k, None if cmd is None else pending[-1][1])
+
+class _ControlHook:
+    """The plant's hook of a closed-loop run: every ``n_ctrl`` samples the controller gets the
+    measurement (through the state source and with the preview, when given) and its command
+    acts ``n_delay`` samples later; the controller's wall time per call is kept (s)."""
+
+    def __init__(self, plant: TruckPlant, excitation: Excitation, controller: Controller,
+                 n_ctrl: int, n_delay: int, state_source: StateSource | None,
+                 sensor: Any) -> None:
+        self.plant, self.controller = plant, controller
+        self.t, self.speed = excitation.t, excitation.speed
+        self.n_ctrl, self.n_delay = n_ctrl, n_delay
+        self.state_source, self.sensor = state_source, sensor
+        self.pending: deque[tuple[int, np.ndarray | None]] = deque()
+        self.seq = 0
+        self.times: list[float] = []
+        self.t_cmd: list[float] = []
+
+    def __call__(self, k: int, s: np.ndarray) -> None:
+        src = self.state_source
+        if src is not None:
+            src.sample(k, s)
+        if k % self.n_ctrl == 0:
+            self._command(k, s)
+        pending = self.pending
         while pending and pending[0][0] <= k:
-            plant.set_command(pending.popleft()[1])
+            self.plant.set_command(pending.popleft()[1])
 
-    raw = plant.simulate(excitation, hook=hook, sub=sub)
-    extra: dict[str, Any] = {"controller_time_s": np.asarray(times),
-                             "controller_t": np.asarray(t_cmd)}
-    if seed is not None:
-        extra["seed"] = np.asarray(seed)
-    if state_source is not None:
-        extra.update(state_source.extra())
-    return plant.trajectory(excitation, raw, controller=name, extra=extra)
+    def _command(self, k: int, s: np.ndarray) -> None:
+        tk = float(self.t[k])
+        meas = self.plant.measure(s, t=tk, speed=float(self.speed[k]), seq=self.seq)
+        src = self.state_source
+        if src is not None:
+            meas = src.measure(k, meas)
+        if self.sensor is not None:
+            meas.preview = self.sensor.latest(tk)
+        self.seq += 1
+        t0 = time.perf_counter()
+        cmd = self.controller.command(meas)
+        self.times.append(time.perf_counter() - t0)
+        self.t_cmd.append(tk)
+        self.pending.append((k + self.n_delay, None if cmd is None else np.asarray(cmd, float)))
+        if src is not None:
+            src.commanded(k, None if cmd is None else self.pending[-1][1])
