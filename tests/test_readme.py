@@ -3,8 +3,8 @@
 import re
 from pathlib import Path
 
+from dbc.decode import frame_table
 from hil.cli import build_parser
-from hil.commands.dbc_tools import frame_table
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

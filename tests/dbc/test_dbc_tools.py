@@ -14,10 +14,10 @@ import pytest
 from dbc import database as dbm
 from dbc.bus import open_bus
 from dbc.codec import Codec, DamperCommand
+from dbc.decode import frame_table
 from dbc.logs import read_messages, write_messages
 from dbc.traffic import simulated_traffic
 from hil.cli import main
-from hil.commands.dbc_tools import frame_table
 
 ROOT = Path(__file__).parents[2]
 FIXTURE = ROOT / "tests" / "fixtures" / "traffic_1s.log"
