@@ -232,7 +232,7 @@ PREVIEW_KINDS = ("oracle", "sensor", "wheelbase")
 # 'smoothed' the MAP road of controller/mpc/road_estimate.py, 'fused' the cell-wise mean of the
 # profiles (road_map.py).
 ROAD_ESTIMATES = ("smoothed", "fused")
-DEFAULT_ROAD_ESTIMATE = "fused"
+DEFAULT_ROAD_ESTIMATE = "smoothed"
 
 
 def attach_preview(ctrl: MpcController, kind: str,

@@ -154,9 +154,10 @@ TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WE
 # b-pillar weights (Wk 20, Wd 9) do better on the random road (docs/control.md, "Headroom").
 PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
 PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
-# mpc-preview's weights: the sensor's noisy road asks for a lower Wd (6) and tyre weights x1.8
-# of the tuned ones (4.5, 4.5, 1.8, 1.8), to hold the front tyre force (docs/control.md).
-PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, bpillar_x_wd=6.0, tire=(4.5, 4.5, 1.8, 1.8))
+# mpc-preview's weights: the sensor's road (the MAP road of controller/mpc/road_estimate.py)
+# keeps the preview preset's Wd 9 and asks for tyre weights x1.8 of the tuned ones
+# (4.5, 4.5, 1.8, 1.8), to hold the front tyre force (docs/control.md, tuned on seeds 10-11).
+PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, tire=(4.5, 4.5, 1.8, 1.8))
 PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
 PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
            "preview-sensor": PREVIEW_SENSOR_SETTINGS}

@@ -6,7 +6,8 @@ of ``cell`` metres. Two sources write into it:
 
 * :class:`LookAheadPreview`: every new, valid ``Measurement.preview`` (plant/preview.py: heights
   at s_j = j ds ahead of the front axle at the profile's time t_p) is written at
-  s(t_p) + s_j, newer profiles over older ones.
+  s(t_p) + s_j, each cell the mean of the profiles that saw it (``fuse``; road_estimate.py's
+  SmoothedPreview, the mpc-preview default, writes the MAP road of the kept profiles instead).
 * :class:`WheelbasePreview`: no sensor. The front tyres' road force is estimated every cycle
   from the one-step prediction error of the measured state (the least-squares fit of Eq. D.2 on
   the velocity rows, with the preview input E of Eq. P.1), turned into a height
