@@ -6,7 +6,7 @@ the state it answers by the same counter (``state_seq``). State n and state n + 
 so an answer can be attributed to n only while n + 15 is not yet on the bus. Two windows follow,
 in periods (realtime: bus time; lockstep: states):
 
-- :data:`ALIAS_CYCLES` = 14, the matching window: the damper ECU (``hil/plant_node.py``,
+- :data:`ALIAS_CYCLES` = 14, the matching window: the damper ECU (``hil/plant_matching.py``,
   ``max_age_cycles``) and the log audit (``hil/audit``) attribute a command to the newest state
   of its sequence sent before it, if that state was sent not more than 14 periods before it;
   otherwise the command is unmatched.
