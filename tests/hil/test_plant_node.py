@@ -462,6 +462,24 @@ class _StallingNode(PlantNode):
         super()._actuate(n, t_sim, s)
 
 
+def _stall_gap(d: np.ndarray) -> int:
+    """Index of the gap the injected stall made: the longest gap between the sends of the
+    states around instant ``_StallingNode.at`` (not of the whole run: a loaded machine stalls
+    the node elsewhere too)."""
+    lo = _StallingNode.at - 3
+    return lo + int(np.argmax(d[lo:_StallingNode.at + 3]))
+
+
+def _schedule_shift(sends: np.ndarray, period: float = 0.005) -> float:
+    """How far (s) the node's send schedule moved over the stall: the median offset of the
+    sends from the instants' nominal times (n periods) well after the stall, less the same
+    before it. Medians over 20 instants: a loaded machine's own late sends do not move it."""
+    n = np.arange(sends.size)
+    off = sends - n * period
+    at = _StallingNode.at
+    return float(np.median(off[at + 20:at + 40]) - np.median(off[at - 40:at - 20]))
+
+
 def test_clock_slip_after_a_stall_sends_every_state_without_a_burst():
     channel = f"plant-node-test-{next(_ch)}"
     exc = build_scenario("random-road", PARAMS, PLANT_DT, duration=0.6, t_start=0.2)
@@ -478,11 +496,10 @@ def test_clock_slip_after_a_stall_sends_every_state_without_a_burst():
     assert res.summary["clock_slips"] >= 1
     assert res.summary["clock_slip_s"] >= 0.03  # the 40 ms stall, less the 5 ms slack
     d = np.diff(res.state_send_times)
-    # one long gap at the stall, then the normal cadence: the instant that was stalled and
-    # the next one (re-based there) may go out back to back, never the ~8 states of a catch-up
-    i = int(np.argmax(d))
-    assert d[i] > 0.03
-    assert np.sum(d[i + 1:i + 8] < 0.002) <= 1, d[i + 1:i + 8]
+    # one long gap at the stall, then the cadence goes on from there: the schedule moved by
+    # the stall (less the slack), no catch-up of the ~8 missed instants
+    assert d[_stall_gap(d)] > 0.03
+    assert _schedule_shift(res.state_send_times) >= 0.03
 
 
 def test_without_slip_a_stall_is_caught_up_in_a_burst():
@@ -497,8 +514,8 @@ def test_without_slip_a_stall_is_caught_up_in_a_burst():
         bus.shutdown()
     assert res.summary["clock_slips"] == 0
     d = np.diff(res.state_send_times)
-    i = int(np.argmax(d))
-    assert np.sum(d[i + 1:i + 8] < 0.002) >= 4  # the missed instants, back to back
+    assert d[_stall_gap(d)] > 0.03
+    assert _schedule_shift(res.state_send_times) < 0.015  # the missed instants caught up
 
 
 def test_sent_state_table_stays_bounded_when_states_are_skipped():
