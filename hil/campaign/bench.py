@@ -1,6 +1,6 @@
 """Campaign engine benchmark: the same campaign on 1 worker and on all cores, and a bare loop.
 
-    python -m hil.campaign.bench [--runs 20] [--duration 10] [--workers 1 2] [--repeat 1]
+    python -m hil.campaign.bench [--runs 20] [--duration 10] [--workers 1 2] [--repeat 1] [--cold]
         [--json]
 
 The campaign: ``--runs`` runs on the random road (``--duration`` s after the settling), four
@@ -20,7 +20,15 @@ close) against the warm bare loop, the strictest figure, though start and close 
 per campaign, not per run; ``overhead_running_pct`` without the start;
 ``overhead_runs_only_pct`` without start and close: what each run costs more on the engine.
 ``fixed_s`` is start plus close on 1 worker and ``runs_for_5pct`` the campaign size (runs of
-this length) from which the whole overhead, fixed cost included, is under 5 %.
+this length) from which the whole overhead, fixed cost included, is under 5 %. The bare loop
+runs with the process's BLAS threads (OpenBLAS: one per core), the workers with one (Dask sets
+``OPENBLAS_NUM_THREADS=1``); ``bare_loop_1blas_s`` is the bare loop limited to one BLAS thread
+too (threadpoolctl) and ``overhead_runs_only_1blas_pct`` the runs-only overhead against it, the
+engine's own cost without the difference in BLAS threads (at load average 8.5 the bare loop
+took 53.5 s with two BLAS threads, 29.5 s with one: docs/campaign.md). ``--cold``
+adds ``bare_cold_s``, ``engine_cold_s`` and ``overhead_cold_pct``: both timed from a fresh
+Python process to its exit (the engine on 1 worker), interpreter start and imports included on
+both sides, as a user waits for a script or for ``truck-hil campaign``.
 Meant for ``truck-hil bench campaign`` (hil/benchmarks/ protocol: add_arguments, run,
 format_report).
 """
@@ -30,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,6 +46,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from hil.campaign.engine import run_campaign, run_serial
 from hil.campaign.spec import Campaign, campaign_from_dict
@@ -64,6 +74,26 @@ def spread(times: Sequence[float | None]) -> dict[str, Any]:
             "p99_s": float(np.percentile(xs, 99)), "max_s": float(xs.max())}
 
 
+# A fresh process: the bare loop, or the engine on 1 worker into a temporary directory.
+_COLD = {"bare": "from hil.campaign.runner import run_serial; run_serial(c.runs, c.name)",
+         "engine": "import tempfile; from hil.campaign.engine import run_campaign\n"
+                   "with tempfile.TemporaryDirectory() as d:\n"
+                   "    run_campaign(c, d, workers=1, progress=False)"}
+
+
+def cold_run_s(kind: str, runs: int, duration: float) -> float:
+    """Wall time (s) of a fresh Python process running the bench campaign ('bare' or
+    'engine'), from its start to its exit."""
+    code = (f"from hil.campaign.bench import bench_campaign\n"
+            f"c = bench_campaign({runs}, {duration!r})\n{_COLD[kind]}\n")
+    if kind == "engine":
+        code = "if __name__ == '__main__':\n" + "".join(
+            f"    {line}\n" for line in code.splitlines())
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True)
+    return time.perf_counter() - t0
+
+
 def runs_for_overhead(fixed_s: float, per_run_s: float, bare_run_s: float,
                       share: float) -> int | None:
     """Fewest runs n with (fixed_s + n per_run_s) / (n bare_run_s) < share; None if the
@@ -83,6 +113,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="worker counts to measure (default: 1 and one per core)")
     p.add_argument("--repeat", type=int, default=1,
                    help="measure each this often, interleaved, and keep the fastest (default 1)")
+    p.add_argument("--cold", action="store_true",
+                   help="also time both from a fresh process (interpreter, imports, runs, "
+                        "exit): the bare loop and the engine on 1 worker, as a user runs them")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -91,17 +124,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     repeat = max(1, int(getattr(args, "repeat", 1)))
     counts = list(dict.fromkeys(args.workers))
     load = list(os.getloadavg())
-    bare = float("inf")
+    bare = bare_1blas = float("inf")
     engine: dict[int, dict[str, Any]] = {}
     serial: list[dict[str, Any]] = []
     bare_runs: list[float | None] = []
     engine_runs: dict[int, list[float | None]] = {n: [] for n in counts}
     run_serial(campaign.runs[:1], campaign.name)  # warm-up: this process's imports and caches
+    cold: dict[str, float] = {}
     for _ in range(repeat):  # interleaved, so that a change of the machine's load hits all
+        for kind in ("bare", "engine") if getattr(args, "cold", False) else ():
+            cold[kind] = min(cold.get(kind, float("inf")),
+                             cold_run_s(kind, args.runs, args.duration))
         t0 = time.perf_counter()
         serial = run_serial(campaign.runs, campaign.name)
         bare = min(bare, time.perf_counter() - t0)
         bare_runs += [r["wall_time_s"] for r in serial]
+        with threadpool_limits(limits=1):  # the workers' BLAS setting (Dask's default)
+            t0 = time.perf_counter()
+            run_serial(campaign.runs, campaign.name)
+            bare_1blas = min(bare_1blas, time.perf_counter() - t0)
         for n in counts:
             with tempfile.TemporaryDirectory(prefix="truck-hil-bench-campaign-") as out:
                 t0 = time.perf_counter()
@@ -128,6 +169,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     report: dict[str, Any] = {"runs": len(campaign.runs), "duration": args.duration,
                               "repeat": repeat, "cores": len(os.sched_getaffinity(0)),
                               "load_average": load, "bare_loop_s": bare,
+                              "bare_loop_1blas_s": bare_1blas,
                               "bare_run_s_sum": sum(r["wall_time_s"] for r in serial),
                               "bare_run_s": spread(bare_runs),
                               "engine": [engine[n] for n in counts]}
@@ -143,6 +185,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # the runs alone: without the cluster's start and close (fixed costs, not per run)
         report["overhead_per_run_runs_only_s"] = (one["running_s"] - bare) / len(campaign.runs)
         report["overhead_runs_only_pct"] = 100.0 * (one["running_s"] / bare - 1.0)
+        # the same against the bare loop with one BLAS thread, as the workers have
+        report["overhead_runs_only_1blas_pct"] = 100.0 * (one["running_s"] / bare_1blas - 1.0)
         report["speedup_runs_only"] = one["running_s"] / most["running_s"]
         # the fixed cost (start: worker processes, imports, warm-up; close) and the campaign
         # size (runs of this length) from which it and the per-run overhead stay under 5 %
@@ -152,6 +196,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             bare / len(campaign.runs), 0.05)
         report["speedup"] = one["wall_s"] / most["wall_s"]
         report["speedup_workers"] = most["workers"]
+    if cold:  # both from a fresh process: what a user waits for either way
+        report["bare_cold_s"], report["engine_cold_s"] = cold["bare"], cold["engine"]
+        report["overhead_cold_pct"] = 100.0 * (cold["engine"] / cold["bare"] - 1.0)
     report["load_average_after"] = list(os.getloadavg())
     return report
 
@@ -161,7 +208,8 @@ def format_report(report: dict[str, Any]) -> str:
              f"fastest of {report['repeat']}), "
              f"{report['cores']} cores, load average {report['load_average'][0]:.2f} before, "
              f"{report['load_average_after'][0]:.2f} after",
-             f"bare loop (one process): {report['bare_loop_s']:.2f} s"]
+             f"bare loop (one process): {report['bare_loop_s']:.2f} s (with one BLAS thread, "
+             f"as the workers: {report['bare_loop_1blas_s']:.2f} s)"]
     for e in report["engine"]:
         lines.append(f"engine, {e['workers']} worker(s): {e['wall_s']:.2f} s (start "
                      f"{e['start_s']:.2f} s, close {e.get('close_s', 0.0):.2f} s, runs' own time "
@@ -188,7 +236,13 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"the runs alone (without the cluster's start and close): speed-up "
                      f"{report['speedup_runs_only']:.2f}x, overhead "
                      f"{report['overhead_per_run_runs_only_s'] * 1e3:.0f} ms a run, "
-                     f"{report['overhead_runs_only_pct']:+.1f} %")
+                     f"{report['overhead_runs_only_pct']:+.1f} % (against the bare loop with "
+                     f"one BLAS thread: {report['overhead_runs_only_1blas_pct']:+.1f} %)")
+        if "bare_cold_s" in report:
+            lines.append(f"from a fresh process (interpreter, imports, runs, exit): bare loop "
+                         f"{report['bare_cold_s']:.2f} s, engine on 1 worker "
+                         f"{report['engine_cold_s']:.2f} s, overhead "
+                         f"{report['overhead_cold_pct']:+.1f} %")
         n5 = report["runs_for_5pct"]
         lines.append(f"fixed cost on 1 worker (start, warm-up, close): {report['fixed_s']:.2f} s; "
                      f"overhead under 5 % from "

@@ -371,9 +371,22 @@ def test_bench_campaign_target_measures_1_and_2_workers_against_the_bare_loop(ca
     assert rep["speedup_runs_only"] == pytest.approx(one["running_s"] / two["running_s"])
     assert rep["overhead_per_run_runs_only_s"] == pytest.approx(
         (one["running_s"] - rep["bare_loop_s"]) / 2)
+    assert rep["fixed_s"] == pytest.approx(one["start_s"] + one["close_s"])
+    assert "runs_for_5pct" in rep and "bare_cold_s" not in rep  # --cold not asked
+    assert rep["bare_loop_1blas_s"] > 0 and rep["overhead_runs_only_1blas_pct"] == pytest.approx(
+        100 * (one["running_s"] / rep["bare_loop_1blas_s"] - 1))
     text = bench.format_report(rep)
     assert "speed-up 2 workers vs 1" in text and "p99" in text and "engine overhead" in text
-    assert "the runs alone" in text
+    assert "the runs alone" in text and "fixed cost on 1 worker" in text
+
+
+def test_bench_campaign_cold_times_both_from_a_fresh_process(capsys):
+    assert main(["bench", "campaign", "--runs", "2", "--duration", "0.5", "--workers", "1",
+                 "--cold", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["bare_cold_s"] > 0 and rep["engine_cold_s"] > 0
+    assert rep["overhead_cold_pct"] == pytest.approx(
+        100 * (rep["engine_cold_s"] / rep["bare_cold_s"] - 1))
 
 
 def test_evaluate_layout_over_seeds_matches_evaluate_per_seed():
