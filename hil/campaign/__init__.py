@@ -3,8 +3,10 @@
     from hil.campaign import load_campaign, run_and_report
     summary = run_and_report(load_campaign("examples/campaign-load-cases.yaml"), "out/c")
 
-Modules: ``spec`` (the YAML spec, validation, expansion into runs), ``engine`` (the Dask task
-and the loop that sends the runs and writes the rows), ``table`` (the Parquet results table),
+Modules: ``spec`` (the YAML spec, validation, expansion into runs), ``runner`` (one run: the
+Dask task ``execute_run`` and the in-process ``run_in_process`` / ``run_serial``), ``warmup``
+(the workers' warm-up plugin), ``engine`` (the cluster and the loop that sends the runs and
+writes the rows), ``table`` (the Parquet results table),
 ``stats`` (paired change vs passive with 95 % CIs over seeds), ``plots`` (trade-off plots),
 ``evaluate`` (``truck-hil evaluate --seeds``), ``sweep`` (``truck-hil sweep``), ``bench``
 (``truck-hil bench campaign``). docs/campaign.md is the user's page.

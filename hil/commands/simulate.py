@@ -4,7 +4,8 @@
         [--design-params FILE] [--json] [--plots DIR] [--road-class B --speed 70 --seed 0]
 
 The passive reference (passive dampers fitted, controller 'passive') always runs too, so that
-change_pct can be computed. Text tables (or, with --json, one JSON object) go to stdout;
+change_pct can be computed. The runs are the campaign engine's, in this process
+(hil/evaluation.py). Text tables (or, with --json, one JSON object) go to stdout;
 progress and messages go to stderr. Exit codes: 0 ok, 2 bad input (parameter file, option).
 """
 
