@@ -132,6 +132,35 @@ def run_scenario(scenario: str, controllers: Sequence[str], params: TruckParams,
     return trajectories(done["none"])
 
 
+def evaluate_road(scenarios: Sequence[str], controllers: Sequence[str], params: TruckParams,
+                  design: TruckParams | None, road: Any, estimators: Sequence[str] = ("none",),
+                  progress: Progress | None = None, be: Backend | None = None,
+                  on_trajectories: Callable[[str, str, dict[str, Any]], None] | None = None
+                  ) -> dict[str, dict[str, dict[str, Any]]]:
+    """The whole of plain ``truck-hil evaluate``: every load case on ``road``, one after
+    another: {estimator: {scenario: {controller: entry}}}, each entry evaluate's ("metrics",
+    "change_pct", "headroom_share_pct"; on the estimate also "estimation_error"); the
+    passive truck (true state) in each. on_trajectories(scenario, estimator, {controller:
+    Trajectory}) after each load case and state (the plots), before its trajectories go."""
+    from hil.report import add_headroom_shares
+
+    out: dict[str, dict[str, dict[str, Any]]] = {e: {} for e in estimators}
+    for scen in scenarios:
+        done = run_load_case(scen, controllers, params, design, road, estimators, progress, be)
+        true = done["none"]  # the passive truck always, the controllers with "none"
+        for est in estimators:
+            runs = true if est == "none" else {PASSIVE: true[PASSIVE], **done.get(est, {})}
+            trajs = trajectories(runs)
+            out[est][scen] = load_case_results(runs)
+            if est == "kalman":
+                add_estimation_error(out[est][scen], trajs)
+            if on_trajectories is not None:
+                on_trajectories(scen, est, trajs)
+    for res in out.values():
+        add_headroom_shares(res)
+    return out
+
+
 def add_estimation_error(results: dict[str, Any], trajs: dict[str, Any]) -> dict[str, Any]:
     """Set ``estimation_error`` (hil.metrics.estimation_error: per state group, error RMS,
     true RMS and their ratio) on every estimated run's entry (in place; returned)."""

@@ -1,6 +1,7 @@
 """Campaign engine: the same campaign on 1 worker and on all cores vs a bare loop, one run.
 
-    truck-hil bench campaign [--runs 20] [--duration 10] [--workers 1 2] [--repeat 1] [--json]
+    truck-hil bench campaign [--runs 20] [--duration 10] [--workers 1 2] [--repeat 1] [--cold]
+        [--json]
 
 The measurement is ``hil.campaign.bench`` (docs/campaign.md): the bare loop (the runs one after
 another in this process), the engine on each worker count (a new LocalCluster on 127.0.0.1

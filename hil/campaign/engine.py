@@ -11,9 +11,8 @@ by default, or an existing scheduler (``tcp://HOST:8786``). Dask reschedules the
 worker that dies on another worker (up to ``distributed.scheduler.allowed-failures``, default 3);
 a run that exhausts that becomes a row with status 'error' (KilledWorker), so every run is
 accounted for. Before the first task every worker warms up (hil/campaign/warmup.py: imports and
-one build of each controller), inside the cluster's start. The LocalCluster's workers start
-without Dask's ``MALLOC_TRIM_THRESHOLD_`` (local_cluster: it made every large numpy temporary
-an mmap and a round of page faults).
+one build of each controller), inside the cluster's start. The LocalCluster's workers run with
+quieter event loops and without Dask's ``MALLOC_TRIM_THRESHOLD_`` (QUIET_WORKERS).
 """
 
 from __future__ import annotations
@@ -101,6 +100,24 @@ class CampaignResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+# Dask settings of the LocalCluster (scheduler, nannies, workers) for CPU-bound tasks of 0.1-10 s
+# and no dashboard. Dask's defaults wake each worker's event loop every 20 ms (tick), sample the
+# running task's stack every 10 ms (profile), read its memory every 100 ms and the system's every
+# 500 ms: about 28 ms of CPU per second of a busy worker, each wake-up taking the GIL from the
+# task; with these, under 4 ms (a Python loop of 8 s on one worker, 2 vCPU under load: 0.54-0.72
+# s against 0.06-0.08 s of the worker's other threads). MALLOC_TRIM_THRESHOLD_ (Dask sets 65536
+# to hand memory back to the OS): set at all, it turns off glibc's adaptive mmap threshold, so
+# every numpy temporary above 128 KiB is a fresh mmap: 2.5x the page faults of the bare loop and
+# +0.35 s of system time over the bench's 20 runs; the runs hold little memory: glibc's default.
+QUIET_WORKERS: dict[str, Any] = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.profile.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+}
+
+
 def local_cluster(n_workers: int | None = None) -> Any:
     """A LocalCluster on 127.0.0.1: n_workers (default: one per core) single-threaded worker
     processes, no dashboard (the scheduler's health/metrics HTTP server on 127.0.0.1, any port).
@@ -109,11 +126,7 @@ def local_cluster(n_workers: int | None = None) -> Any:
     from distributed import LocalCluster
 
     n = n_workers or len(os.sched_getaffinity(0))
-    # Dask sets MALLOC_TRIM_THRESHOLD_=65536 in its workers (to hand memory back to the OS);
-    # set at all, it stops glibc's adaptive mmap threshold, so every numpy temporary above
-    # 128 KiB is a fresh mmap: 2.5x the page faults of the same runs in the bare loop, +0.35 s
-    # system time over the bench's 20 runs. The runs hold little memory: glibc's default.
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    with dask.config.set(QUIET_WORKERS):  # the Nannies pass it on to their worker processes
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                             host="127.0.0.1", scheduler_port=0, dashboard_address=None,
                             scheduler_kwargs={"dashboard": False,

@@ -53,10 +53,8 @@ from hil.commands.simulate import (
 from hil.evaluation import (  # noqa: F401 - evaluate's library names, importable here
     KEPT_METRICS,
     add_estimation_error,
+    evaluate_road,
     kept_pct,
-    load_case_results,
-    run_load_case,
-    trajectories,
 )
 from hil.report import format_estimation_error, format_side_by_side
 from plant.scenarios import SCENARIOS
@@ -114,8 +112,6 @@ def _over_seeds(args: argparse.Namespace, controllers: list[str], scenarios: lis
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from hil.report import add_headroom_shares
-
     params, design = load_truck(args)
     controllers = _controllers(args.controller)
     scenarios = list(dict.fromkeys(args.scenarios))  # keep order, drop repeats
@@ -126,22 +122,13 @@ def _evaluate(args: argparse.Namespace) -> int:
                            "engine)")
     ests = _estimators(args)
     progress = Progress(len(scenarios) * (1 + len(ests) * len(controllers)))
-    by_est: dict[str, dict[str, Any]] = {e: {} for e in ests}
-    for scen in scenarios:
-        done = run_load_case(scen, controllers, params, design, args, ests, progress,
-                             sim.backend())
-        true = done["none"]  # the passive truck always, the controllers with "none"
-        if "none" in ests:
-            by_est["none"][scen] = load_case_results(true)
-            plots(trajectories(true), scen, args.plots, progress)
-        if "kalman" in ests:
-            est = {PASSIVE: true[PASSIVE], **done.get("kalman", {})}
-            by_est["kalman"][scen] = add_estimation_error(load_case_results(est),
-                                                          trajectories(est))
-            if args.estimator == "kalman":
-                plots(trajectories(est), scen, args.plots, progress)
-    for res in by_est.values():
-        add_headroom_shares(res)
+
+    def plot(scenario: str, estimator: str, trajs: dict[str, Any]) -> None:
+        if estimator == ests[0]:  # the state whose report is printed first
+            plots(trajs, scenario, args.plots, progress)
+
+    by_est = evaluate_road(scenarios, controllers, params, design, args, ests, progress,
+                           sim.backend(), plot)
     if args.estimator == "both":
         _emit_both(by_est["none"], by_est["kalman"], args)
     else:
