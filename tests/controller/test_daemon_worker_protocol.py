@@ -14,9 +14,11 @@ from controller.daemon.main import worker_spec
 from controller.daemon.worker import EXECUTORS, Worker, WorkerSpec, make_worker
 
 ROOT = Path(__file__).resolve().parents[2]
-# the modules that hold an executor: the loop, the daemon's entry point, the rig and its bench
-USERS = ("controller/daemon/loop.py", "controller/daemon/main.py", "hil/rig.py",
-         "hil/benchmarks/loop.py")
+# the modules that hold an executor: the loop and its parts, the daemon's entry point, the rig
+# and its bench
+USERS = ("controller/daemon/loop.py", "controller/daemon/loop_base.py",
+         "controller/daemon/supervision.py", "controller/daemon/runloop.py",
+         "controller/daemon/main.py", "hil/rig.py", "hil/benchmarks/loop.py")
 
 
 def protocol_members() -> tuple[set[str], set[str], set[str]]:
