@@ -59,7 +59,8 @@ class SmootherSettings:
     """node_spacing: m, D of R.1; road_class: ISO 8608 class of the prior (R.2; the design
     road, class B); behind: m kept behind the rear axle (profiles and own points further back
     are dropped); max_profiles: most profiles in one solve (a standstill adds no road);
-    own_road: the front tyres' road from the measured state as points of R.3, with
+    own_road: the front tyres' road from the measured state as points of R.3 (off: it
+    measured 0.6 points of az_w worse closed loop, docs/control.md "Headroom"), with
     state_noise (m): its error, measured on the true state (loaded truck, class B, 70 km/h:
     0.58 / 0.65 mm rms left / right, docs/control.md); own_points: most kept."""
 
