@@ -59,7 +59,8 @@ CONTROLLER_OPTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     "mpc-osqp": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-c": {"preset": (str,), "time_budget_s": _NUM},
     **{name: {"preset": (str,), "time_budget_s": _NUM}
-       for name in ("mpc-daqp", "mpc-oracle", "mpc-preview", "mpc-preview-wheelbase")},
+       for name in ("mpc-daqp", "mpc-oracle", "mpc-preview-wheelbase")},
+    "mpc-preview": {"preset": (str,), "time_budget_s": _NUM, "road_estimate": (str,)},
 }
 TOP_KEYS = ("name", "controllers", "scenarios", "seeds", "road_classes", "speeds", "durations",
             "params", "design_params", "estimators", "runs", "report")

@@ -435,3 +435,19 @@ def test_weights_and_options_reach_the_controller():
     assert w.cab_roll == THESIS_SETTINGS.weights.cab_roll  # the rest is the preset's
     assert mpc.settings.damper_lag == THESIS_SETTINGS.damper_lag
     assert np.all(np.asarray(sky.c_sky) == 12345.0)
+
+
+def test_a_spec_chooses_mpc_previews_road_estimate():
+    from controller.mpc.road_estimate import SmoothedPreview
+    from hil.campaign.engine import build_controller
+    from plant.params import load_params
+
+    c = campaign_from_dict(tiny(controllers=[
+        {"name": "mpc-preview", "label": "fused", "options": {"road_estimate": "fused"}},
+        {"name": "mpc-preview", "label": "default"}], seeds=[0]))
+    fused, default = (build_controller(r, load_params()) for r in c.runs if not r.is_reference)
+    assert not isinstance(fused.preview, SmoothedPreview)
+    assert isinstance(default.preview, SmoothedPreview)
+    with pytest.raises(SpecError, match="road_estimate"):
+        campaign_from_dict(tiny(controllers=[{"name": "mpc", "options": {"road_estimate":
+                                                                        "fused"}}]))
