@@ -33,6 +33,7 @@ import numpy as np
 import pytest
 import yaml
 
+from controller.realtime import FAULTS_PRIORITY
 from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperMode
 from dbc.logs import read_messages
@@ -114,7 +115,7 @@ class Rig:
         p = self._spawn(CLI + ["faults", "--interface", "socketcan", "--plant-side", self.ch,
                                "--controller-side", controller_channel, "--schedule",
                                str(sched), "--stats-json", str(self.tmp / "faults.json"),
-                               "--rt-priority", "55"],
+                               "--rt-priority", str(FAULTS_PRIORITY)],
                         "faults", stdout=subprocess.DEVNULL)
         assert wait_for_frame("socketcan", self.ch, dbm.ID_CONTROLLER_STATUS, 120.0, p), \
             f"proxy not forwarding: {(self.tmp / 'faults.err').read_text()[-3000:]}"
