@@ -24,7 +24,9 @@ The rule, in order:
    ACTIVE (PASSIVE for the passive controller); rejected as non-finite or misshapen,
    FALLBACK_SOLVER_FAILURE; else FALLBACK_SAFETY_REJECT, reason the verdict's first one.
 4. Any command is sent only while the state is younger than the alias window (``age`` <
-   ``alias_age``); older, nothing goes out.
+   ``alias_age``, :func:`in_alias_window`); older, nothing goes out. ``age`` is the state's
+   age at the decision; the loop applies the same rule once more right before the send (a
+   stall between the two can age the state past the window).
 
 Between states the loop sends fail-safe frames (:func:`failsafe_mode`, zero forces), the
 SHUTDOWN frame and the status frame (:func:`status_mode`).
@@ -91,7 +93,7 @@ class CycleInputs(NamedTuple):
     skipped: str = ""  # "" (a cycle), SUPERSEDED or LATE_PICKUP
     answer_skipped: bool = True  # config timing.answer_skipped
     newer: int = 0  # sequence steps from a skipped state to the newest of its batch
-    age: float = 0.0  # the state's age (since its arrival) when its command would go out
+    age: float = 0.0  # the state's age (since its arrival) at the decision
     alias_age: float = math.inf  # the alias window: no command for a state this old
 
 
@@ -131,6 +133,12 @@ _ACTIVE, _FAULT = W.Mode.ACTIVE, W.Mode.FAULT
 _CHECKED, _PASSIVE = Forces.CHECKED, Forces.PASSIVE
 
 
+def in_alias_window(age: float, alias_age: float) -> bool:
+    """Rule 4: a command may go out for a state of ``age`` s only while it is younger than the
+    alias window ``alias_age`` (dbc/sequence.py ANSWER_CYCLES periods; inf for lockstep)."""
+    return age < alias_age
+
+
 def _skipped(i: CycleInputs, send: bool) -> Decision:
     """Rule 1: a state skipped unsolved."""
     if i.skipped not in (SUPERSEDED, LATE_PICKUP):
@@ -143,7 +151,7 @@ def _skipped(i: CycleInputs, send: bool) -> Decision:
 
 def decide(i: CycleInputs) -> Decision:
     """The command for one state (rules 1-4 of the module docstring)."""
-    send = i.age < i.alias_age  # rule 4
+    send = in_alias_window(i.age, i.alias_age)  # rule 4
     if i.skipped:
         return _skipped(i, send)
     if i.mode != _ACTIVE or not i.solver:  # rule 2

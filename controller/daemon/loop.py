@@ -9,7 +9,7 @@ feeds each frame to the wire (codec receiver), and when state n is complete it
    ``deadline - deadline_margin`` (deadline = arrival of n's first frame + ``timing.deadline``);
 4. sends the command controller/daemon/decision.py decides from the cycle's facts: the checked
    answer (safety layer, on the quantised forces) or a fallback -- nothing if the state is by
-   then as old as the alias window.
+   then as old as the alias window (checked again right before the send).
 
 Everything the solver does happens in another process, so a solver stuck in C code holding its
 GIL cannot delay step 4. Between states the loop sends the 10 Hz status frame, the fail-safe
@@ -35,7 +35,14 @@ import numpy as np
 
 from controller.daemon import safety as S
 from controller.daemon import watchdog as W
-from controller.daemon.decision import CycleInputs, Decision, Forces, Outcome, decide
+from controller.daemon.decision import (
+    CycleInputs,
+    Decision,
+    Forces,
+    Outcome,
+    decide,
+    in_alias_window,
+)
 from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
 from controller.daemon.realtime_setup import RealtimeReport, setup_realtime
 from controller.daemon.runloop import RunMixin
@@ -59,7 +66,7 @@ class _Cycle:
 
     __slots__ = ("now", "t_arr", "deadline", "send_at", "seq64", "rate_ref", "mode", "worker",
                  "rid", "t_req", "v", "passive_u", "forces", "cmd_mode", "msg", "reason",
-                 "solve", "solve_cpu", "roundtrip", "t_answer", "sent", "t_sent", "age")
+                 "solve", "solve_cpu", "roundtrip", "t_answer", "sent", "t_sent")
 
     def __init__(self, now: float, t_arr: float, deadline: float, send_at: float, seq64: int,
                  rate_ref: tuple[np.ndarray | None, float | None], mode: W.Mode,
@@ -70,11 +77,11 @@ class _Cycle:
         self.rid, self.t_req, self.v, self.passive_u = rid, t_req, v, passive_u
         self.forces: np.ndarray = passive_u
         self.cmd_mode = _FALLBACK
-        self.msg: can.Message | None = None  # encoded by ControlLoop._ask_solver / _transmit
+        self.msg: can.Message  # encoded by ControlLoop._ask_solver / _decide
         self.reason = ""
         self.solve = self.solve_cpu = self.roundtrip = self.t_answer = math.nan
         self.sent = False
-        self.t_sent = self.age = math.nan
+        self.t_sent = math.nan
 
 
 class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
@@ -134,7 +141,8 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
             # the alias window, so the cycle has a command and the bus says it was missed;
             # older than that its 4-bit state_seq could name a newer state: left unanswered,
             # the ECU's command timeout covers the gap (decision.decide, rule 1).
-            answered = self._answer_skipped(ev, seq64, t_arr, deadline, superseded, newer)
+            answered = self._answer_skipped(ev, seq64, t_arr, deadline, superseded, newer,
+                                            now - t_arr)
             self._skip_stale(ev, seq64, now, age, superseded, answered=answered, newer=newer)
             if W.REPEATED not in self.wd.last_kinds:
                 # valid input (the watchdog's on_skipped): the previous state of the next one
@@ -184,29 +192,33 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
             return self._prev_meas
         return None
 
-
     def _decide(self, cy: _Cycle, ev: StateEvent) -> Decision:
         """The command of an admitted state: its facts (in ACTIVE with a solver: the solver
-        asked, its answer checked) and the age it goes out at, to :func:`decision.decide`;
-        sets ``cy.cmd_mode``, ``cy.reason``, ``cy.forces`` and ``cy.age``. A passive command
-        to be sent is recorded as the safety layer's rate reference."""
+        asked, its answer checked; the state's age at pick-up) to :func:`decision.decide`;
+        sets ``cy.cmd_mode``, ``cy.reason``, ``cy.forces`` and encodes ``cy.msg``. A passive
+        command is recorded as the safety layer's rate reference."""
         outcome, verdict = Outcome.NOT_ASKED, None
         active = cy.mode == W.Mode.ACTIVE and self.worker is not None
         if active:
             outcome, verdict = self._ask_solver(cy, ev)
-        t = self.clock()
-        cy.age = t - cy.t_arr
         accepted, why = (False, "") if verdict is None else (
             verdict.accepted, verdict.reasons[0] if verdict.reasons else "")
         d = decide(CycleInputs(cy.mode, self.wd.last_kinds, self.worker is not None, outcome,
-                               accepted, why, self.passive_controller, "", True, 0, cy.age,
-                               self.alias_age))  # (positional: half the cost of keywords)
+                               accepted, why, self.passive_controller, "", True, 0,
+                               cy.now - cy.t_arr, self.alias_age))  # (positional: cheaper)
         assert d.mode is not None  # a cycle always has a mode (only a skip sends nothing)
         cy.cmd_mode, cy.reason = d.mode, d.reason
         if d.forces is Forces.CHECKED and verdict is not None:
             cy.forces = verdict.forces
-        elif d.forces is Forces.PASSIVE and d.send:  # the fallback: the next rate reference
-            self.safety.record(cy.passive_u, t if active else cy.now)
+        if not active:
+            self.safety.record(cy.passive_u, cy.now)
+            cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq)
+            return d
+        if cy.cmd_mode != _FALLBACK or d.forces is not Forces.PASSIVE:
+            # not the fallback encoded before asking: the same E2E counter as that (unsent) one
+            cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq, counter=cy.msg.data[1] & 0x0F)
+        if d.forces is Forces.PASSIVE:
+            self.safety.record(cy.passive_u, self.clock())  # what is sent: the fallback
         return d
 
     def _ask_solver(self, cy: _Cycle, ev: StateEvent) -> tuple[Outcome, S.Verdict | None]:
@@ -252,27 +264,23 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
         return verdict
 
     def _transmit(self, cy: _Cycle, ev: StateEvent, d: Decision) -> bool:
-        """The decided command encoded and sent; False: not sent, the state was as old as the
-        alias window at the decision (counted as stale instead)."""
+        """The last age check (decision rule 4, again at the send) and the send; False: not
+        sent, the state would be as old as the alias window when the command reaches the bus
+        (counted as stale instead)."""
         st = self.stats
-        if not d.send:
+        age_at_send = self.clock() - cy.t_arr
+        if not (d.send and in_alias_window(age_at_send, self.alias_age)):
             # Fresh at pick-up, but the loop stalled before the send (descheduled, host stall):
             # the answer would reach the ECU when its state_seq may already name a newer state.
             # Not sent; counted as stale; the rate reference and the E2E counter are as if
             # this command had never been made.
             self.safety.restore_rate_reference(cy.rate_ref)
-            if cy.msg is not None:  # the encoded fallback's counter: the next command's
-                self._reuse_counter = cy.msg.data[1] & 0x0F
+            self._reuse_counter = cy.msg.data[1] & 0x0F
             st.late_unsent += 1
-            self._skip_stale(ev, cy.seq64, cy.now, cy.age, False, counted_state=True)
+            self._skip_stale(ev, cy.seq64, cy.now, age_at_send, False, counted_state=True)
             return False
-        if cy.msg is None:
-            cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq)
-        elif cy.cmd_mode != _FALLBACK or d.forces is not Forces.PASSIVE:
-            # not the fallback encoded before asking: the same E2E counter as that (unsent) one
-            cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq, counter=cy.msg.data[1] & 0x0F)
-        if cy.age > st.answer_age_max:
-            st.answer_age_max = cy.age
+        if age_at_send > st.answer_age_max:
+            st.answer_age_max = age_at_send
         cy.sent = self._send(cy.msg)
         cy.t_sent = self.clock()
         if cy.sent and self._wire_commanded is not None:
@@ -302,7 +310,6 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
         else:
             self.pinger.tick(t_sent)  # only after a cycle that met its deadline
         if self.on_command is not None:
-            assert cy.msg is not None  # set by _transmit
             self.on_command(cy.msg, {"seq": ev.seq, "seq64": cy.seq64, "mode": cy.cmd_mode,
                                      "reason": cy.reason, "t_arrival": cy.t_arr,
                                      "t_sent": t_sent, "sent": cy.sent,

@@ -14,7 +14,13 @@ import math
 import numpy as np
 
 from controller.daemon import watchdog as W
-from controller.daemon.decision import LATE_PICKUP, SUPERSEDED, CycleInputs, decide
+from controller.daemon.decision import (
+    LATE_PICKUP,
+    SUPERSEDED,
+    CycleInputs,
+    decide,
+    in_alias_window,
+)
 from controller.daemon.loop_base import LoopBase
 from controller.daemon.wire import StateEvent
 
@@ -23,22 +29,26 @@ class SkipMixin(LoopBase):
     """The control loop's handling of a state it skips unsolved."""
 
     def _answer_skipped(self, ev: StateEvent, seq64: int, t_arr: float, deadline: float,
-                        superseded: bool, newer: int) -> bool:
+                        superseded: bool, newer: int, pickup_age: float) -> bool:
         """Send the passive command for a state the loop skips (stale at pick-up or
         superseded), mode FALLBACK_DEADLINE_MISS (FAULT_LATCHED while latched), fallback
         reason ``superseded`` or ``late_pickup``, when the decision says so. True if it went
-        out; False if it is not to be answered or already as old as the alias window.
+        out; False if it is not to be answered, or already as old as the alias window at the
+        send (not sent: the E2E counter is kept for the next command).
         The passive command is always allowed (safety layer); it is recorded as the rate
         reference, because the ECU applies it at this state's actuation instant."""
-        age = self.clock() - t_arr
         d = decide(CycleInputs(self.wd.mode, skipped=SUPERSEDED if superseded else LATE_PICKUP,
                                answer_skipped=self.cfg.timing.answer_skipped, newer=newer,
-                               age=age, alias_age=self.alias_age))
-        if not d.send or d.mode is None:
-            return False  # nothing encoded: the E2E counter is the next command's
+                               age=pickup_age, alias_age=self.alias_age))
+        if d.mode is None:
+            return False  # not to be answered: nothing encoded
         v = np.asarray(ev.meas.damper_velocity, dtype=float)
         forces, _ = self.safety.passive(v)
         msg = self._encode(forces, d.mode, ev.seq)
+        age = self.clock() - t_arr
+        if not (d.send and in_alias_window(age, self.alias_age)):  # rule 4, at the send
+            self._reuse_counter = msg.data[1] & 0x0F
+            return False
         st = self.stats
         if age > st.answer_age_max:
             st.answer_age_max = age

@@ -23,6 +23,7 @@ from controller.daemon.decision import (
     decide,
     degraded_mode,
     failsafe_mode,
+    in_alias_window,
     status_mode,
 )
 from controller.daemon.wire import CommandMode as C
@@ -229,6 +230,13 @@ def test_the_rules_hold_over_the_whole_input_space():
         # fail-safe frames (zero forces) are the run loop's, never a cycle's
         assert d.forces is not Forces.ZERO
     assert n > 10_000
+
+
+def test_the_alias_window_at_the_send():
+    """Rule 4 as the loop applies it again right before a send: younger than the window only."""
+    assert in_alias_window(0.0, ALIAS) and in_alias_window(math.nextafter(ALIAS, 0.0), ALIAS)
+    assert not in_alias_window(ALIAS, ALIAS) and not in_alias_window(1.0, ALIAS)
+    assert in_alias_window(1e9, math.inf)  # lockstep: no window
 
 
 def test_degraded_mode_reads_only_the_kinds():
