@@ -11,8 +11,9 @@ in periods (realtime: bus time; lockstep: states):
   of its sequence sent before it, if that state was sent not more than 14 periods before it;
   otherwise the command is unmatched.
 - :data:`ANSWER_CYCLES` = 13, the daemon's answer window, one period inside it
-  (``controller/daemon/loop.py``): a state skipped behind fewer than 13 newer states is answered
-  at once with a passive fallback, behind more it is left unanswered, and every answer is
+  (``controller/daemon/decision.py``, ``skipped.py``): a state skipped behind fewer than 13
+  newer states is answered at once with a passive fallback, behind more it is left unanswered,
+  and every answer is
   re-checked right before the send to be less than 13 periods old. The period of margin is the
   answer's trip to the bus and the receiver's own timing, so whatever the daemon sends lands
   inside the 14 of the ECU and the audit, and none of its answers can alias.

@@ -35,7 +35,7 @@ class ExportData:
 
 
 def default_safety_limits(ctrl: MpcController, codec: Codec) -> SafetyLimits:
-    """The daemon's default safety limits (controller/daemon/loop.py with a default config):
+    """The daemon's default safety limits (controller/daemon/loop_base.py with a default config):
     force_max = the largest DBC force grid point <= dampers.f_max, tolerance = half the DBC
     force resolution + 1 uN."""
     d = ctrl.params.dampers
