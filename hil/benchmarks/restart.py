@@ -1,17 +1,16 @@
 """Solver process start and restart: forkserver vs spawn (controller.worker_start), same run.
 
-For each start method, one ``SolverWorker`` (controller/daemon/worker/process.py, the daemon's solver
-process) is started, then restarted ``--restarts`` times the way the daemon restarts a dead or
-hung solver (``restart()``: SIGKILL, start the next without waiting). Each figure is wall time
-from the call to the solver's READY (controller built and warmed up: the first cycle it can
-answer), p50/p99/max over the restarts, plus the cold start (round 1's first start: for the
-forkserver it includes starting the server and its imports; later rounds reuse the server, as
-the daemon's restarts do). Memory: RSS and PSS
-(/proc/PID/smaps_rollup: shared pages split between the processes that map them) of the last
-solver and, for the forkserver, of the server itself. Ratios: spawn / forkserver (> 1 = the
-forkserver is faster). Cases alternate (spawn, forkserver, spawn, ...) in ``--rounds`` rounds
-so that a change in the machine's speed during the run hits both.
-"""
+For each start method, one ``SolverWorker`` (controller/daemon/worker/process.py, the daemon's
+solver process) is started, then restarted ``--restarts`` times the way the daemon restarts a
+dead or hung solver (``restart()``: SIGKILL, start the next without waiting). Each figure is
+wall time from the call to the solver's READY (controller built and warmed up: the first cycle
+it can answer), p50/p99/max over the restarts, plus the cold start (round 1's first start: for
+the forkserver it includes starting the server and its imports; later rounds reuse the server,
+as the daemon's restarts do). Memory: RSS and PSS (/proc/PID/smaps_rollup: shared pages split
+between the processes that map them) of the last solver and, for the forkserver, of the server
+itself. Ratios: spawn / forkserver (> 1 = the forkserver is faster). Cases alternate (spawn,
+forkserver, spawn, ...) in ``--rounds`` rounds so that a change in the machine's speed during
+the run hits both."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""controller.executor inline (controller/daemon/worker/inline.py InlineWorker): the passive law called
-in the loop thread, no solver process. Same contract on the bus as the other executors: every
-command passive and matched one-to-one, ACTIVE-mode answers are the controller's (mode PASSIVE)."""
+"""controller.executor inline (controller/daemon/worker/inline.py InlineWorker): the passive law
+called in the loop thread, no solver process. Same contract on the bus as the other executors:
+every command passive and matched one-to-one, ACTIVE-mode answers are the controller's (mode
+PASSIVE)."""
 
 from __future__ import annotations
 
