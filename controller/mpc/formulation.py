@@ -46,6 +46,7 @@ from controller.design_model import (
     N_OUTPUTS,
     DesignModel,
     Maxima,
+    StateSpace,
 )
 from controller.mpc.augment import pad_outputs, with_iso_filters, with_lag
 from controller.mpc.prediction import TAILS, RoadSettings, prediction_model
@@ -260,8 +261,25 @@ class MpcFormulation:
         self.maxima: Maxima = model.maxima
         self.u_max = self.maxima.u
         self.inner = InnerRegion.from_region(region, st.chord_fractions)
-        nu, ny = st.nu, st.ny
-        self.n_u = n_u = 4 * nu
+        self.n_u = 4 * st.nu
+        sys0, sysp, road0, roadp = self._systems()
+        self._discretise(sys0, sysp, road0, roadp)
+        rows = self._condense(sys0, road0, roadp)
+        self.n_outputs = N_OUTPUTS
+        self._passivity_groups(rows)
+        self.A_plus, self.Bvx, self.b_const = self._passivity_rows()
+        self.n_groups = self.A_plus.shape[0] // self.rows_per_group
+        d_rs = np.array([model.params.suspension.rattle_compression_front] * 2
+                        + [model.params.suspension.rattle_compression_rear] * 2) - st.rs_margin
+        self.d_rs = np.tile(d_rs, st.ny)
+        self.b_pass_n = model.b_pass / self.u_max  # passive coefficient, normalised force/(m/s)
+        self._closed_form_tail()
+        self._cycle_helpers()
+
+    def _systems(self) -> tuple[StateSpace, StateSpace, tuple, tuple]:
+        """The prediction systems at sample 0 and of the tail (normalised; with the damper lag,
+        the ISO filters or padded outputs) and their road-force input columns (E, D_r)."""
+        model, st = self.model, self.settings
         sys0, sysp = model.normalised(0.0), model.normalised(1.0)
         self.tau_lag = tau = model.params.dampers.time_constant if st.damper_lag else 0.0
         if tau > 0:
@@ -279,7 +297,14 @@ class MpcFormulation:
         self.n_internal = nx - 22  # states the controller tracks itself (not measured)
         self.n_preview = npv = preview_steps(st)  # road-force blocks of R, 4 each
         self.n_road_in = nr = 4 * (npv + 1) if npv else 0
-        self.nxe = nxe = nx + nr  # x0 extended by R (the preview as known "initial state")
+        self.nxe = nx + nr  # x0 extended by R (the preview as known "initial state")
+        return sys0, sysp, road0, roadp
+
+    def _discretise(self, sys0: StateSpace, sysp: StateSpace, road0: tuple,
+                    roadp: tuple) -> None:
+        """Eq. 3.1-3.2: the delay step tau_c, the rest of the cycle, whole cycles (input and
+        tail systems) and their road-force inputs."""
+        st, nx, npv = self.settings, self.nx, self.n_preview
         self.A_tau, self.B_tau = sys0.discretise(st.tau_c)  # Eq. 3.1
         self.E_tau = self.E0 = self.Ep = np.zeros((nx, 4))
         self.Dr0, self.Drp = road0[1], roadp[1]  # outputs' direct road-force terms
@@ -299,11 +324,19 @@ class MpcFormulation:
         self.A0, self.B0 = sys0.discretise(st.ts)  # Eq. 3.2, k <= Nu
         self.Ap, _ = sysp.discretise(st.ts)  # Eq. 3.2, k > Nu (u = 0)
         self.C0, self.D0, self.Cp = sys0.C, sys0.D, sysp.C
+
+    def _condense(self, sys0: StateSpace, road0: tuple,
+                  roadp: tuple) -> dict[str, np.ndarray]:
+        """Condensed prediction (Eq. 3.3-3.4), accumulated step by step; never stored per
+        cycle. Sets H, F, the deflection rows (Eq. 3.22) and the damper-velocity rows over the
+        input horizon (Eq. 3.15); returns the rows the passivity groups pick from (velocity
+        and lagged force of steps 1..Nu, and the velocity rows). With preview, Phi maps the
+        extended x0e = [x0, R]: R's block 1 + k is the road force of step k (held from the
+        last block on, Eq. P.1), so every x0 matrix gets R's columns and the per-cycle products
+        stay the same."""
+        st, nx, nxe, n_u, npv = self.settings, self.nx, self.nxe, self.n_u, self.n_preview
+        nu, ny = st.nu, st.ny
         w2 = np.concatenate([st.weights.outputs(), st.weights.iso_outputs()]) ** 2
-        # Condensed prediction (Eq. 3.3-3.4), accumulated step by step; never stored per cycle.
-        # With preview, Phi maps the extended x0e = [x0, R]: R's block 1 + k is the road force
-        # of step k (held from the last block on, Eq. P.1), so every x0 matrix below gets R's
-        # columns and the per-cycle products stay the same.
         Phi = np.eye(nx, nxe)
         Gam = np.zeros((nx, n_u))
         H = np.eye(n_u) * st.weights.u**2
@@ -355,24 +388,25 @@ class MpcFormulation:
         self.Mdx, self.MdU = Mdx, MdU
         self.Md_all = np.hstack([Mdx, MdU])  # one matvec for the passive deflection prediction
         self.Mvx, self.MvU = Mvx, MvU
-        self.n_outputs = N_OUTPUTS
-        # What each passivity group constrains, affine in (x0, U): the force f_g and the
-        # velocity v_g it must be passive at (group g = (k-1)*4 + l).
-        if st.passivity_on == "force":  # the lagged force w_k at v_k, k = 1..Nu
-            self.Mfx, self.MfU, self.Mgx, self.MgU = Mwx, MwU, Mgx, MgU
+        return {"Mgx": Mgx, "MgU": MgU, "Mwx": Mwx, "MwU": MwU}
+
+    def _passivity_groups(self, rows: dict[str, np.ndarray]) -> None:
+        """What each passivity group constrains, affine in (x0, U): the force f_g and the
+        velocity v_g it must be passive at (group g = (k-1)*4 + l)."""
+        n_u = self.n_u
+        if self.settings.passivity_on == "force":  # the lagged force w_k at v_k, k = 1..Nu
+            self.Mfx, self.MfU = rows["Mwx"], rows["MwU"]
+            self.Mgx, self.MgU = rows["Mgx"], rows["MgU"]
         else:  # the demand u_k at v_k, k = 1..Nu-1
             E = np.eye(n_u)[4:]
-            self.Mfx, self.MfU = np.zeros((n_u - 4, nxe)), E
-            self.Mgx, self.MgU = Mvx[4:], MvU[4:]
-        self.A_plus, self.Bvx, self.b_const = self._passivity_rows()
-        self.n_groups = self.A_plus.shape[0] // self.rows_per_group
-        d_rs = np.array([model.params.suspension.rattle_compression_front] * 2
-                        + [model.params.suspension.rattle_compression_rear] * 2) - st.rs_margin
-        self.d_rs = np.tile(d_rs, ny)
-        um, inner = self.u_max, self.inner
-        self.b_pass_n = model.b_pass / um  # passive coefficient in normalised force per m/s
-        # Eq. 3.16 in closed form for steps k >= 1 given u_0:
-        # (I + b M_v,U) U_1 = -b (M_v,x x0 + M_v,U[:, :4] u_0)  =>  U_1 = K_x x0 + K_u u_0
+            self.Mfx, self.MfU = np.zeros((n_u - 4, self.nxe)), E
+            self.Mgx, self.MgU = self.Mvx[4:], self.MvU[4:]
+
+    def _closed_form_tail(self) -> None:
+        """Eq. 3.16 in closed form for steps k >= 1 given u_0:
+        (I + b M_v,U) U_1 = -b (M_v,x x0 + M_v,U[:, :4] u_0)  =>  U_1 = K_x x0 + K_u u_0."""
+        st, n_u, nu = self.settings, self.n_u, self.settings.nu
+        Mvx, MvU = self.Mvx, self.MvU
         bt = np.tile(self.b_pass_n, nu - 1)
         if st.passivity_on == "force":  # f_{k+1} = -b v_{k+1}, k = 1..Nu-1: rows 4.. of G
             G = self.MfU + np.tile(self.b_pass_n, nu)[:, None] * self.MgU
@@ -383,19 +417,23 @@ class MpcFormulation:
             Mi = np.eye(n_u - 4) + bt[:, None] * MvU[4:, 4:]
             self._K_x = np.linalg.solve(Mi, -bt[:, None] * Mvx[4:])
             self._K_u = np.linalg.solve(Mi, -bt[:, None] * MvU[4:, :4])
+
+    def _cycle_helpers(self) -> None:
+        """Per-cycle helpers (same values as computed inline, so the per-cycle results are bit
+        for bit those of controller/mpc/reference.py): the region's chords normalised, u_0
+        box chords as Python floats, contiguous velocity blocks, the rattle-space threshold,
+        rows k >= 1 of Md_all."""
+        st, um, inner, n_u = self.settings, self.u_max, self.inner, self.n_u
         self._chord_a = inner.a / um + st.overlap
         self._chord_b = inner.b / um
         self._cmin_n = inner.c_min / um
         self._cap_n = inner.cap / um
-        # per-cycle helpers (same values as computed inline, so the per-cycle results are bit
-        # for bit those of controller/mpc/reference.py): u_0 box chords as Python floats,
-        # contiguous velocity blocks, the rattle-space threshold, rows k >= 1 of Md_all
         self._neg_b_pass_n = (-self.b_pass_n).tolist()
         self._box_chords = list(zip((self._chord_a - st.overlap).tolist(),
                                     self._chord_b.tolist(), strict=True))
-        self._Mvx_1 = np.ascontiguousarray(Mvx[4:])
-        self._MvU_10 = np.ascontiguousarray(MvU[4:, :4])
-        self._MvU_11 = np.ascontiguousarray(MvU[4:, 4:])
+        self._Mvx_1 = np.ascontiguousarray(self.Mvx[4:])
+        self._MvU_10 = np.ascontiguousarray(self.MvU[4:, :4])
+        self._MvU_11 = np.ascontiguousarray(self.MvU[4:, 4:])
         self._rs_thr_1 = (-st.kappa * self.d_rs)[4:]
         self._Md_all_1 = self.Md_all[4:]
         self._no_rs = (np.zeros((0, n_u)), np.zeros(0), np.zeros(0, dtype=np.int64))
