@@ -64,7 +64,7 @@ class SkipMixin(LoopBase):
         if self.on_command is not None:
             self.on_command(msg, {"seq": ev.seq, "seq64": seq64, "mode": d.mode,
                                   "reason": d.reason, "t_arrival": t_arr, "t_sent": t_sent,
-                                  "sent": sent,
+                                  "sent": sent, "age_at_send": age,
                                   "t_start": t_sent, "deadline": deadline,
                                   "t_drained": self._t_drained, "forces": np.asarray(forces),
                                   "v": v, "solve": math.nan, "solve_cpu": math.nan,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dbc.sequence import ANSWER_CYCLES
 from plant.damper_region import PassivityRegion
 from tests.controller.daemon_bus import (
     FAILSAFE_REQUESTS,
@@ -53,7 +54,9 @@ def assert_all_passive(seen):
     # (match_commands: one or the other, as reported)
     for r in seen.records:
         if r["reason"] in LATE_REASONS:
-            assert r["t_sent"] - r["t_arrival"] < 0.065, r
+            # the daemon's promise: the age checked right before the send is inside the
+            # answer window (the send itself may be preempted after that check)
+            assert r["age_at_send"] < ANSWER_CYCLES * 0.005, r
         else:
             assert r["t_start"] - r["t_arrival"] <= seen.max_state_age + 1e-9, r
     for r in seen.skipped:
