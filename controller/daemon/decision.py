@@ -27,6 +27,11 @@ The rule, in order:
    ``alias_age``, :func:`in_alias_window`); older, nothing goes out. ``age`` is the state's
    age at the decision; the loop applies the same rule once more right before the send (a
    stall between the two can age the state past the window).
+5. The solver's forces (an ACTIVE command) go out only by the cycle's deadline, checked right
+   before the send (:func:`solver_forces_late`): a loop preempted between the answer and the
+   send sends the deadline fallback instead (:data:`LATE_SEND`: FALLBACK_DEADLINE_MISS, the
+   passive law, reason ``deadline``), so that a command on the bus after its deadline always
+   says so.
 
 Between states the loop sends fail-safe frames (:func:`failsafe_mode`, zero forces), the
 SHUTDOWN frame and the status frame (:func:`status_mode`).
@@ -107,6 +112,8 @@ class Decision(NamedTuple):
 
 
 NOTHING = Decision(None, Forces.NONE, "", False)
+# rule 5: an ACTIVE command found past its deadline at the send goes out as the deadline fallback
+LATE_SEND = Decision(CommandMode.FALLBACK_DEADLINE_MISS, Forces.PASSIVE, "deadline", True)
 
 
 def degraded_mode(mode: W.Mode, kinds: tuple[str, ...] | list[str]) -> CommandMode:
@@ -139,6 +146,13 @@ def in_alias_window(age: float, alias_age: float) -> bool:
     return age < alias_age
 
 
+def solver_forces_late(mode: CommandMode | None, t: float, deadline: float) -> bool:
+    """Rule 5: True if a command of ``mode`` about to be sent at ``t`` carries the solver's
+    forces (ACTIVE) past the cycle's ``deadline`` (monotonic s; inf in lockstep): it is then
+    sent as :data:`LATE_SEND`."""
+    return mode is CommandMode.ACTIVE and t > deadline
+
+
 def _skipped(i: CycleInputs, send: bool) -> Decision:
     """Rule 1: a state skipped unsolved."""
     if i.skipped not in (SUPERSEDED, LATE_PICKUP):
@@ -150,7 +164,8 @@ def _skipped(i: CycleInputs, send: bool) -> Decision:
 
 
 def decide(i: CycleInputs) -> Decision:
-    """The command for one state (rules 1-4 of the module docstring)."""
+    """The command for one state (rules 1-4 of the module docstring; rule 5 is the send's:
+    :func:`solver_forces_late`)."""
     send = in_alias_window(i.age, i.alias_age)  # rule 4
     if i.skipped:
         return _skipped(i, send)

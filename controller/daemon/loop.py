@@ -36,12 +36,14 @@ import numpy as np
 from controller.daemon import safety as S
 from controller.daemon import watchdog as W
 from controller.daemon.decision import (
+    LATE_SEND,
     CycleInputs,
     Decision,
     Forces,
     Outcome,
     decide,
     in_alias_window,
+    solver_forces_late,
 )
 from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
 from controller.daemon.realtime_setup import RealtimeReport, setup_realtime
@@ -65,8 +67,8 @@ class _Cycle:
     transmit to account (monotonic s; ``v``, ``forces``: N_DAMPERS arrays)."""
 
     __slots__ = ("now", "t_arr", "deadline", "send_at", "seq64", "rate_ref", "mode", "worker",
-                 "rid", "t_req", "v", "passive_u", "forces", "cmd_mode", "msg", "reason",
-                 "solve", "solve_cpu", "roundtrip", "t_answer", "sent", "t_sent")
+                 "rid", "t_req", "v", "passive_u", "forces", "cmd_mode", "msg", "fallback",
+                 "reason", "solve", "solve_cpu", "roundtrip", "t_answer", "sent", "t_sent")
 
     def __init__(self, now: float, t_arr: float, deadline: float, send_at: float, seq64: int,
                  rate_ref: tuple[np.ndarray | None, float | None], mode: W.Mode,
@@ -78,6 +80,7 @@ class _Cycle:
         self.forces: np.ndarray = passive_u
         self.cmd_mode = _FALLBACK
         self.msg: can.Message  # encoded by ControlLoop._ask_solver / _decide
+        self.fallback: can.Message | None = None  # ACTIVE: the deadline fallback, same counter
         self.reason = ""
         self.solve = self.solve_cpu = self.roundtrip = self.t_answer = math.nan
         self.sent = False
@@ -215,7 +218,9 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
             cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq)
             return d
         if cy.cmd_mode != _FALLBACK or d.forces is not Forces.PASSIVE:
-            # not the fallback encoded before asking: the same E2E counter as that (unsent) one
+            # not the fallback encoded before asking: the same E2E counter as that one, which
+            # stays at hand for a send found past the deadline (decision rule 5)
+            cy.fallback = cy.msg
             cy.msg = self._encode(cy.forces, cy.cmd_mode, ev.seq, counter=cy.msg.data[1] & 0x0F)
         if d.forces is Forces.PASSIVE:
             self.safety.record(cy.passive_u, self.clock())  # what is sent: the fallback
@@ -268,7 +273,8 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
         sent, the state would be as old as the alias window when the command reaches the bus
         (counted as stale instead)."""
         st = self.stats
-        age_at_send = self.clock() - cy.t_arr
+        t_check = self.clock()
+        age_at_send = t_check - cy.t_arr
         if not (d.send and in_alias_window(age_at_send, self.alias_age)):
             # Fresh at pick-up, but the loop stalled before the send (descheduled, host stall):
             # the answer would reach the ECU when its state_seq may already name a newer state.
@@ -281,11 +287,25 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
             return False
         if age_at_send > st.answer_age_max:
             st.answer_age_max = age_at_send
+        if cy.fallback is not None and solver_forces_late(cy.cmd_mode, t_check,
+                                                          cy.deadline + self.late_after):
+            self._late_send(cy, t_check)
         cy.sent = self._send(cy.msg)
         cy.t_sent = self.clock()
         if cy.sent and self._wire_commanded is not None:
             self._wire_commanded(ev.seq, cy.forces, cy.cmd_mode.name)
         return True
+
+    def _late_send(self, cy: _Cycle, t: float) -> None:
+        """Decision rule 5: the solver's forces found past the deadline at the send (the loop
+        was preempted after the answer) are replaced by the deadline fallback encoded before
+        asking (same E2E counter), and the rate reference by the passive law sent at ``t``."""
+        self.safety.restore_rate_reference(cy.rate_ref)
+        self.safety.record(cy.passive_u, t)
+        assert cy.fallback is not None
+        cy.msg, cy.forces = cy.fallback, cy.passive_u
+        cy.cmd_mode, cy.reason = _FALLBACK, LATE_SEND.reason
+        self.stats.late_sends += 1
 
     def _account(self, cy: _Cycle, ev: StateEvent) -> None:
         """The cycle is over: bookkeeping only (counters, rings, the watchdog ping, the

@@ -126,6 +126,7 @@ class Stats:
     stale_answered: int = 0  # ... of them answered at once with a passive fallback
     stale_age_max: float = 0.0  # s, oldest of them
     late_unsent: int = 0  # answers not sent: older than the alias window at the send (stall)
+    late_sends: int = 0  # ACTIVE answers past the deadline at the send: sent as the fallback
     answer_age_max: float = 0.0  # s, oldest answer sent, at its last age check before the send
     deadline_misses: int = 0  # a command put on the bus after its deadline
     unknown_frames: int = 0
@@ -173,6 +174,7 @@ class Stats:
             "stale_answered": self.stale_answered,
             "stale_age_max_ms": self.stale_age_max * 1e3,
             "late_unsent": self.late_unsent,
+            "late_sends": self.late_sends,
             "answer_age_max_ms": self.answer_age_max * 1e3,
             "deadline_misses": self.deadline_misses,
             "unknown_frames": self.unknown_frames,
@@ -294,6 +296,8 @@ class StatsCollector:
                  "from a foreign source address", s.foreign_status_frames),
                 ("truckhil_tx_blocked", "Frames refused by the TX whitelist", s.tx_blocked),
                 ("truckhil_late_answers", "Solver answers discarded as late", s.late_answers),
+                ("truckhil_late_sends", "Solver answers found past the deadline at the send, "
+                 "sent as the deadline fallback", s.late_sends),
                 ("truckhil_demands_saturated", "Demands saturated onto the region",
                  s.demands_saturated),
                 ("truckhil_worker_restarts", "Solver process restarts", s.worker_restarts)):
