@@ -26,6 +26,21 @@ CYCLE_WAIT = 0.001  # s the loop waits in place (at most) for the rest of a stat
 MAX_BATCH = 256  # frames read from the bus before they are handled (about 50 states)
 
 
+def wake_at(now: float, mode: W.Mode, next_status: float, next_failsafe: float | None,
+            state_timeout_at: float) -> float:
+    """When the run loop must next be back from waiting for a frame (monotonic s): the next
+    status frame, the next fail-safe frame (in FAILSAFE), and the watchdog's state timeout
+    (``state_timeout_at``: the last valid state + watchdog.state_timeout) while it is still
+    ahead and can still fire, i.e. not in FAILSAFE (already timed out) or FAULT (latched: the
+    watchdog never times out from there). A moment already past is no reason to wake: the
+    loop's tick at ``now`` has dealt with it (a past one kept would make every wait 0 s: a
+    busy loop, at SCHED_FIFO a CPU taken from everything below the daemon)."""
+    wake = next_status if next_failsafe is None else min(next_status, next_failsafe)
+    if mode not in (W.Mode.FAILSAFE, W.Mode.FAULT) and state_timeout_at > now:
+        wake = min(wake, state_timeout_at + 1e-4)
+    return wake
+
+
 class RunMixin(FrameMixin):
     """The loop's run, its between-state frames, its shutdown and summary."""
 
@@ -115,12 +130,9 @@ class RunMixin(FrameMixin):
                 if max_seconds is not None and now - t_start >= max_seconds:
                     self.request_stop("max_seconds")
                     break
-                wake = next_status
-                if next_failsafe is not None:
-                    wake = min(wake, next_failsafe)
                 ref = self.wd.last_valid_t if self.wd.last_valid_t is not None else self.wd.t0
-                if mode != W.Mode.FAILSAFE:
-                    wake = min(wake, ref + self.wd.cfg.state_timeout + 1e-4)
+                wake = wake_at(now, mode, next_status, next_failsafe,
+                               ref + self.wd.cfg.state_timeout)
                 timeout = min(max(wake - self.clock(), 0.0), period)
                 msg = self._next_frame(timeout)
                 t_in_place = math.inf  # bound: back to the loop's own duties (set below)
