@@ -34,6 +34,10 @@ SOFTIRQ_PRIORITY = 70  # the UML guest's ksoftirqd, which delivers the vcan fram
 PLANT_PRIORITY = 60  # the plant node (demo, soak): its samples go out on time
 FAULTS_PRIORITY = 55  # the fault proxy: it is the wire, above the daemon, below the plant
 LOOP_PRIORITY = 50  # the daemon's control loop (config realtime.priority, its default)
+# hil/stall_canary's contention canary: just above the daemon's loop, so it is late whenever
+# anything above the daemon (the rig's plant and proxy, the softirq, a stopped machine) holds
+# the CPU, and never because of the daemon or its solver
+CONTENTION_CANARY_PRIORITY = LOOP_PRIORITY + 1
 SOLVER_PRIORITY = solver_priority(LOOP_PRIORITY)  # the solver process, one below the loop
 RECORDER_PRIORITY = 40  # the demo's recorder thread, below the daemon (it shares the GIL)
 UML_HOST_PRIORITY = 10  # host SCHED_FIFO of the UML guest, below the host's kernel threads

@@ -10,6 +10,14 @@ vCPU was stolen) stopped. The rig's timing checks use it to name the cause of a 
 timing bound missed while the canary saw the machine stop is the machine's; missed while it did
 not, the rig's own (a real failure).
 
+The same process one step above the daemon's control loop (:func:`contention_canary`,
+``CONTENTION_CANARY_PRIORITY``) is late whenever anything above the daemon holds the CPU: a
+stopped machine, and also the rig's own higher-priority work (the plant node, the fault proxy,
+the softirq delivering frames) on a machine with one CPU for all of them, which the stall canary
+cannot see. It is never late because of the daemon or its solver, which run below it. The
+checks of the daemon's own timing judge it against this canary: what the daemon lost to the
+rest of the machine is not the daemon's lateness.
+
     python -m hil.stall_canary OUT.json [--period 0.002] [--priority N]
 
 runs until SIGTERM / SIGINT, then writes its report to OUT.json (``StallCanary`` does this for
@@ -27,7 +35,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.realtime import STALL_CANARY_PRIORITY, set_fifo
+import numpy as np
+
+from controller.realtime import CONTENTION_CANARY_PRIORITY, STALL_CANARY_PRIORITY, set_fifo
 
 PERIOD_S = 0.001  # s between wake-ups: a stop of the machine longer than this is seen; two
 # syscalls each, ~2 % of UML's one CPU pinned on its host CPU (11 us each, hil/uml_host.py)
@@ -122,6 +132,23 @@ class CanaryReport:
                 lost += b - a
         return lost
 
+    def stopped_each_s(self, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
+        """:meth:`stopped_s` for many windows [t0[i], t1[i]] (wall s) at once."""
+        t0, t1 = np.asarray(t0, dtype=float), np.asarray(t1, dtype=float)
+        out = np.zeros(t0.shape)
+        if not self.late:
+            return out
+        late = np.array(sorted(self.late), dtype=float)
+        t, start = late[:, 0], late[:, 0] - late[:, 1] * 1e-3
+        longest = float(late[:, 1].max()) * 1e-3
+        lo = np.searchsorted(t, t0, side="left")
+        hi = np.searchsorted(t, t1 + longest, side="right")
+        for i in np.nonzero(hi > lo)[0]:
+            a, b = lo[i], hi[i]
+            overlap = np.minimum(t[a:b], t1[i]) - np.maximum(start[a:b], t0[i])
+            out[i] = float(overlap[overlap > 0].sum())
+        return out
+
     def explains(self, t0: float, t1: float, excess_s: float) -> bool:
         """True if the machine was stopped for at least ``excess_s`` (less one canary period,
         the longest stop it can miss) within [t0, t1]: a deadline missed by ``excess_s`` in that
@@ -167,6 +194,41 @@ class StallCanary:
             self.report = CanaryReport(d["sched_fifo"], d["wall_start"], d["wall_end"],
                                        d["wakeups"], d["late_max_ms"], d["late_sum_ms"],
                                        [tuple(x) for x in d["late"]], d["period_s"])
+
+
+def contention_canary(out: Path, period: float = PERIOD_S) -> StallCanary:
+    """The canary right above the daemon's control loop (module docstring): its lost time in
+    a window is what everything above the daemon took from it there."""
+    return StallCanary(out, period, CONTENTION_CANARY_PRIORITY)
+
+
+class Canaries:
+    """Both canaries for a ``with`` block, their reports set on exit: ``machine`` (the stall
+    canary, ``DIR/canary.json``: a stopped machine; judges the plant's and the rig's timing)
+    and ``daemon`` (the contention canary, ``DIR/contention.json``: what everything above
+    the daemon took from it; judges the daemon's own timing)."""
+
+    def __init__(self, directory: Path, period: float = PERIOD_S) -> None:
+        self._machine = StallCanary(Path(directory) / "canary.json", period)
+        self._daemon = contention_canary(Path(directory) / "contention.json", period)
+        self.machine: CanaryReport | None = None
+        self.daemon: CanaryReport | None = None
+
+    def __enter__(self) -> Canaries:
+        self._machine.__enter__()
+        try:
+            self._daemon.__enter__()
+        except BaseException:
+            self._machine.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self._daemon.__exit__(*exc)
+        finally:
+            self._machine.__exit__(*exc)
+            self.machine, self.daemon = self._machine.report, self._daemon.report
 
 
 if __name__ == "__main__":  # pragma: no cover
