@@ -29,6 +29,8 @@ import argparse
 import signal
 import sys
 
+from controller.realtime import PLANT_PRIORITY
+
 
 def _plant(args: argparse.Namespace) -> int:
     from dbc.bus import BusConfigError, open_node_bus
@@ -49,6 +51,8 @@ def _plant(args: argparse.Namespace) -> int:
 
     if args.scenario not in SCENARIOS:
         return fail(2, f"error: unknown scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
+    if not 0 <= args.rt_priority <= 99:
+        return fail(2, f"error: --rt-priority must be 0-99, got {args.rt_priority}")
     try:
         params = load_params(args.params)
         exc = build_scenario(args.scenario, params, PLANT_DT, duration=args.duration,
@@ -87,17 +91,11 @@ def _plant(args: argparse.Namespace) -> int:
     except NodeConfigError as err:
         bus.shutdown()
         return fail(2, f"error: {err}")
-    old = {s: signal.signal(s, lambda *_: node.stop.set()) for s in (signal.SIGTERM,
-                                                                      signal.SIGINT)}
     print(f"truck-hil plant: {args.scenario} on {args.interface}:{args.channel}, {args.clock}, "
           f"{exc.duration:.1f} s ...", file=sys.stderr, flush=True)
-    try:
-        res = node.run()
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        bus.shutdown()
+    res, fifo = _run_node(node, bus, args.rt_priority)
     summary = dict(res.summary)
+    summary["sched_fifo"] = fifo
     try:
         summary["metrics"] = compute_metrics(res.trajectory)
     except ValueError as err:  # run shorter than the settling
@@ -118,6 +116,24 @@ def _plant(args: argparse.Namespace) -> int:
                   f"tire_force_rms {[round(v) for v in m['tire_force_rms']]} N")
     sys.stdout.flush()
     return 0 if summary["audit"]["ok"] else 1
+
+
+def _run_node(node, bus, rt_priority: int):
+    """Run the node (SIGTERM / SIGINT end it at its next instant) at SCHED_FIFO
+    ``rt_priority`` where given and permitted, then close its bus: (result, FIFO granted)."""
+    from hil.sched import sched_fifo_while
+
+    old = {s: signal.signal(s, lambda *_: node.stop.set()) for s in (signal.SIGTERM,
+                                                                      signal.SIGINT)}
+    try:
+        if not rt_priority:
+            return node.run(), False
+        with sched_fifo_while(rt_priority, "truck-hil plant") as fifo:
+            return node.run(), fifo
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -167,5 +183,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--end-on-signal", action="store_true",
                    help="SIGTERM/SIGINT end the run at the next instant and print the results "
                         "(default: stop sending states, run the damper ECU to the end)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="SCHED_FIFO priority of the node, 1-99 (0: normal; skipped with a "
+                        "warning where not permitted). The rig runs it at "
+                        f"{PLANT_PRIORITY}, above the daemon (controller/realtime.py): the "
+                        "emulated truck keeps real time first")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=_plant)

@@ -404,6 +404,28 @@ def test_plant_command_without_a_controller_stays_on_the_failsafe_law(capsys):
     assert obj["metrics"]["damper_power_max"] <= 0.0
 
 
+def test_plant_command_rt_priority_runs_the_node_at_sched_fifo_and_restores(capsys):
+    """--rt-priority N: the node runs at SCHED_FIFO N where permitted (the JSON says so) and the
+    calling thread is back at its old policy afterwards; out of 0-99 is refused (exit 2,
+    naming the option); without it the node runs at normal priority."""
+    import json
+    import os
+
+    from controller.realtime import PLANT_PRIORITY, fifo_permitted
+    from hil.cli import main as cli_main
+
+    argv = ["plant", "--interface", "virtual", "--channel", "plant-cli-rt", "--duration",
+            "0.05", "--settle", "0", "--json"]
+    before = os.sched_getscheduler(0)
+    cli_main(argv + ["--rt-priority", str(PLANT_PRIORITY)])
+    assert json.loads(capsys.readouterr().out)["sched_fifo"] is fifo_permitted()
+    assert os.sched_getscheduler(0) == before
+    cli_main(argv)
+    assert json.loads(capsys.readouterr().out)["sched_fifo"] is False
+    assert cli_main(argv + ["--rt-priority", "100"]) == 2
+    assert "--rt-priority must be 0-99, got 100" in capsys.readouterr().err
+
+
 def test_bench_plant_node_reports_per_cycle_cost():
     import argparse
 
