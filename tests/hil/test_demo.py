@@ -29,12 +29,32 @@ def road(duration: float, settle: float = 0.5):
     return build_scenario("random-road", PARAMS, PLANT_DT, duration=duration, t_start=settle)
 
 
+def _count_mismatch(run) -> str:
+    """What a failed count check shows (seen twice in UML: 501 answers, 500 states, 500 sent):
+    the audit's odd records (ambiguous, out of order), the log's first and last frames, the
+    node's counters and its commands that are not a single answer."""
+    a = run.audit.summary
+    odd = [(round(r.t_bus, 6), r.mode, r.state_seq, r.state_n, r.ambiguous, r.out_of_order)
+           for r in run.audit.records if r.ambiguous or r.out_of_order]
+    ids = [(round(float(m.timestamp), 6), f"{m.arbitration_id:08X}", m.data.hex())
+           for m in run.messages]
+    node = {k: run.node.summary.get(k) for k in ("states_sent", "actuation", "lockstep_wait_s",
+                                                 "tx_errors", "other_frames", "overruns")}
+    cmds = [(r.state_n, r.mode, r.duplicate) for r in run.node.commands
+            if r.state_n is None or r.duplicate]
+    return (f"audit answers {a['answers']} states {a['states']} ambiguous "
+            f"{a.get('ambiguous_commands')} out of order {a.get('out_of_order_commands')}; odd "
+            f"records {odd[:6]}; node {node}; node's odd commands {cmds[:6]}; frames "
+            f"{len(ids)}, first {ids[:8]}, last {ids[-8:]}; daemon "
+            f"{ {k: (run.daemon or {}).get(k) for k in ('states', 'commands', 'stale_skipped')} }")
+
+
 def _matched_one_to_one(run) -> None:
     a = run.audit.summary
     assert a["non_passive"] == 0, a
     assert a["unmatched_commands"] == 0 and a["duplicates"] == 0, a
     assert a["unanswered_states"] == 0, a
-    assert a["answers"] == a["states"] == run.node.states_sent
+    assert a["answers"] == a["states"] == run.node.states_sent, _count_mismatch(run)
     # the plant's own audit of what it received agrees with the audit of the recorded log
     p = run.node.summary["audit"]
     for key in ("answers", "non_passive", "unmatched_commands", "duplicates"):
