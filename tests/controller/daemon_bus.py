@@ -248,3 +248,22 @@ def stale_skipped(seen: Seen) -> set[int]:
 def late_answered(seen: Seen) -> set[int]:
     """States the loop skipped as stale and answered at once with a passive fallback."""
     return {r["k"] for r in seen.skipped if r["answered"]}
+
+
+def feed_stepped(loop: ControlLoop, wire: DbcWire, listener: can.BusABC, n: int,
+                 clock: list[float], period: float) -> list:
+    """States 0..n-1 (hil.benchmarks.loop's) fed to ``loop`` one at a time, the simulated clock
+    ``clock[0]`` one ``period`` on before each; the frames carry no bus timestamp, so only that
+    clock dates them. Returns the DamperCommands ``listener`` then finds on the bus, decoded."""
+    from hil.benchmarks.loop import _states
+
+    for frames in _states(n, Codec()):
+        clock[0] += period
+        for m in frames:
+            m.timestamp = 0.0
+        loop.on_frames(list(frames), clock[0])
+    cmds = []
+    while (m := listener.recv(0.2)) is not None:
+        if m.arbitration_id == wire.command_id:
+            cmds.append(wire.codec.decode_command(m))
+    return cmds

@@ -32,9 +32,7 @@ def _late_send_rig(stall: float, lockstep: bool = False):
     from controller.daemon.main import worker_spec
     from controller.daemon.wire import DbcWire
     from controller.daemon.worker import make_worker
-    from dbc.codec import Codec
-    from hil.benchmarks.loop import _states
-    from tests.controller.daemon_bus import PARAMS
+    from tests.controller.daemon_bus import PARAMS, feed_stepped
 
     ch = f"late-send-{stall}-{lockstep}"
     over = {"bus": {"interface": "virtual", "channel": ch},
@@ -63,15 +61,7 @@ def _late_send_rig(stall: float, lockstep: bool = False):
         return encode(forces, mode, seq, counter)
 
     wire.encode_command = slow_encode
-    for frames in _states(20, Codec()):
-        clock[0] += cfg.timing.period
-        for m in frames:
-            m.timestamp = 0.0
-        loop.on_frames(list(frames), clock[0])
-    cmds = []
-    while (m := listener.recv(0.2)) is not None:
-        if m.arbitration_id == wire.command_id:
-            cmds.append(wire.codec.decode_command(m))
+    cmds = feed_stepped(loop, wire, listener, 20, clock, cfg.timing.period)
     worker.stop()
     bus.shutdown()
     listener.shutdown()

@@ -49,9 +49,7 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
     from controller.daemon.main import worker_spec
     from controller.daemon.wire import DbcWire
     from controller.daemon.worker import make_worker
-    from dbc.codec import Codec
-    from hil.benchmarks.loop import _states
-    from tests.controller.daemon_bus import PARAMS
+    from tests.controller.daemon_bus import PARAMS, feed_stepped
 
     ch = f"stalled-send-{stall_seq}-{lockstep}"
     over = {"bus": {"interface": "virtual", "channel": ch},
@@ -83,15 +81,7 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
         return encode(forces, mode, seq, counter)
 
     wire.encode_command = slow_encode
-    for frames in _states(stall_seq + 12, Codec()):
-        clock[0] += cfg.timing.period
-        for m in frames:
-            m.timestamp = 0.0
-        loop.on_frames(list(frames), clock[0])
-    cmds = []
-    while (m := listener.recv(0.2)) is not None:
-        if m.arbitration_id == wire.command_id:
-            cmds.append(wire.codec.decode_command(m))
+    cmds = feed_stepped(loop, wire, listener, stall_seq + 12, clock, cfg.timing.period)
     bus.shutdown()
     listener.shutdown()
     return loop, answered, skipped, cmds
