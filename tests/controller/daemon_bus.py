@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from controller.daemon.config import load_config
+from controller.daemon.config import DaemonConfig, load_config
 from controller.daemon.logs import JsonLog
 from controller.daemon.loop import ControlLoop
 from controller.daemon.main import worker_spec
 from controller.daemon.wire import DbcWire
-from controller.daemon.worker import make_worker
+from controller.daemon.worker import Worker, make_worker
 from dbc.bus import open_bus
 from dbc.codec import Codec, TruckStateFrame
 from dbc.database import ID_COMMAND, ID_CONTROLLER_STATUS
@@ -267,3 +267,41 @@ def feed_stepped(loop: ControlLoop, wire: DbcWire, listener: can.BusABC, n: int,
         if m.arbitration_id == wire.command_id:
             cmds.append(wire.codec.decode_command(m))
     return cmds
+
+
+@dataclass
+class SteppedLoop:
+    """A ControlLoop on an in-process virtual channel and a simulated clock (see
+    :func:`stepped_loop`); the caller shuts the buses and the worker down."""
+
+    loop: ControlLoop
+    cfg: DaemonConfig
+    wire: DbcWire
+    bus: can.BusABC
+    listener: can.BusABC
+    worker: Worker
+    clock: list[float]
+
+
+def stepped_loop(ch: str, controller: str, lockstep: bool = False,
+                 extra: dict | None = None) -> SteppedLoop:
+    """The inline ``controller`` in a ControlLoop on virtual channel ``ch`` whose clock is
+    ``clock[0]`` (monotonic s, moved by the test), recovering after 3 clean states;
+    ``lockstep``: a lockstep plant's settings; ``extra``: more config sections."""
+    over: dict = {"bus": {"interface": "virtual", "channel": ch},
+                  "controller": {"name": controller, "executor": "inline"},
+                  "observability": {"metrics_port": 0, "systemd_notify": False},
+                  "watchdog": {"recover_cycles": 3, "late_after": 0.5, "state_timeout": 1.0}}
+    if lockstep:
+        over["testing"] = {"lockstep_plant": True}
+        over["timing"] = {"max_state_age": 1.0}
+    over.update(extra or {})
+    cfg = load_config(None, over)
+    bus = can.Bus(interface="virtual", channel=ch)
+    listener = can.Bus(interface="virtual", channel=ch)
+    wire = DbcWire()
+    worker = make_worker(cfg, worker_spec(cfg))
+    worker.start()
+    clock = [1000.0]
+    loop = ControlLoop(cfg, bus, wire, worker, PARAMS, JsonLog("error"), clock=lambda: clock[0])
+    return SteppedLoop(loop, cfg, wire, bus, listener, worker, clock)

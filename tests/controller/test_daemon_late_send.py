@@ -24,33 +24,12 @@ def _late_send_rig(stall: float, lockstep: bool = False):
     """Twenty states through a loop with the inline constant-force controller; the ACTIVE
     encoding of state STALL_SEQ takes ``stall`` s. Returns (loop, on_command records by seq64,
     the decoded commands on the bus)."""
-    import can
+    from tests.controller.daemon_bus import feed_stepped, stepped_loop
 
-    from controller.daemon.config import load_config
-    from controller.daemon.logs import JsonLog
-    from controller.daemon.loop import ControlLoop
-    from controller.daemon.main import worker_spec
-    from controller.daemon.wire import DbcWire
-    from controller.daemon.worker import make_worker
-    from tests.controller.daemon_bus import PARAMS, feed_stepped
-
-    ch = f"late-send-{stall}-{lockstep}"
-    over = {"bus": {"interface": "virtual", "channel": ch},
-            "controller": {"name": "constant", "executor": "inline"},
-            "safety": {"saturate_demand": True},  # 0 N onto the region: an ACTIVE command
-            "observability": {"metrics_port": 0, "systemd_notify": False},
-            "watchdog": {"recover_cycles": 3, "late_after": 0.5, "state_timeout": 1.0}}
-    if lockstep:
-        over["testing"] = {"lockstep_plant": True}
-        over["timing"] = {"max_state_age": 1.0}
-    cfg = load_config(None, over)
-    bus = can.Bus(interface="virtual", channel=ch)
-    listener = can.Bus(interface="virtual", channel=ch)
-    wire = DbcWire()
-    worker = make_worker(cfg, worker_spec(cfg))
-    worker.start()
-    clock = [1000.0]  # simulated monotonic time, s
-    loop = ControlLoop(cfg, bus, wire, worker, PARAMS, JsonLog("error"), clock=lambda: clock[0])
+    # 0 N saturated onto the region: an ACTIVE command
+    r = stepped_loop(f"late-send-{stall}-{lockstep}", "constant", lockstep,
+                     {"safety": {"saturate_demand": True}})
+    loop, wire, clock = r.loop, r.wire, r.clock
     records: dict[int, dict] = {}
     loop.on_command = lambda msg, r: records.__setitem__(r["seq64"], r)
     encode = wire.encode_command
@@ -61,10 +40,10 @@ def _late_send_rig(stall: float, lockstep: bool = False):
         return encode(forces, mode, seq, counter)
 
     wire.encode_command = slow_encode
-    cmds = feed_stepped(loop, wire, listener, 20, clock, cfg.timing.period)
-    worker.stop()
-    bus.shutdown()
-    listener.shutdown()
+    cmds = feed_stepped(loop, wire, r.listener, 20, clock, r.cfg.timing.period)
+    r.worker.stop()
+    r.bus.shutdown()
+    r.listener.shutdown()
     return loop, records, cmds
 
 

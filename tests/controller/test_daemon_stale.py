@@ -41,32 +41,10 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
     ``stall_seq`` up (fresh) and sending its answer (the first command encoding of that state
     moves the clock on). The frames carry no bus timestamp, so only the simulated clock dates
     them: the outcome does not depend on the machine's speed."""
-    import can
+    from tests.controller.daemon_bus import feed_stepped, stepped_loop
 
-    from controller.daemon.config import load_config
-    from controller.daemon.logs import JsonLog
-    from controller.daemon.loop import ControlLoop
-    from controller.daemon.main import worker_spec
-    from controller.daemon.wire import DbcWire
-    from controller.daemon.worker import make_worker
-    from tests.controller.daemon_bus import PARAMS, feed_stepped
-
-    ch = f"stalled-send-{stall_seq}-{lockstep}"
-    over = {"bus": {"interface": "virtual", "channel": ch},
-            "controller": {"name": "passive", "executor": "inline"},
-            "observability": {"metrics_port": 0, "systemd_notify": False},
-            "watchdog": {"recover_cycles": 3, "late_after": 0.5, "state_timeout": 1.0}}
-    if lockstep:
-        over["testing"] = {"lockstep_plant": True}
-        over["timing"] = {"max_state_age": 1.0}
-    cfg = load_config(None, over)
-    bus, listener = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual",
-                                                                       channel=ch)
-    wire = DbcWire()
-    worker = make_worker(cfg, worker_spec(cfg))
-    worker.start()
-    clock = [1000.0]  # simulated monotonic time, s
-    loop = ControlLoop(cfg, bus, wire, worker, PARAMS, JsonLog("error"), clock=lambda: clock[0])
+    r = stepped_loop(f"stalled-send-{stall_seq}-{lockstep}", "passive", lockstep)
+    loop, wire, clock = r.loop, r.wire, r.clock
     answered, skipped = [], []
     loop.on_command = lambda msg, r: answered.append(r["seq64"])
     loop.on_skip = lambda r: skipped.append(r)
@@ -81,9 +59,9 @@ def _stalled_send_rig(stall_seq: int, lockstep: bool = False):
         return encode(forces, mode, seq, counter)
 
     wire.encode_command = slow_encode
-    cmds = feed_stepped(loop, wire, listener, stall_seq + 12, clock, cfg.timing.period)
-    bus.shutdown()
-    listener.shutdown()
+    cmds = feed_stepped(loop, wire, r.listener, stall_seq + 12, clock, r.cfg.timing.period)
+    r.bus.shutdown()
+    r.listener.shutdown()
     return loop, answered, skipped, cmds
 
 
