@@ -42,6 +42,11 @@ SOLVER_PRIORITY = solver_priority(LOOP_PRIORITY)  # the solver process, one belo
 RECORDER_PRIORITY = 40  # the demo's recorder thread, below the daemon (it shares the GIL)
 UML_HOST_PRIORITY = 10  # host SCHED_FIFO of the UML guest, below the host's kernel threads
 
+# The interpreter's switch interval (sys.setswitchinterval) while a real-time thread shares the
+# GIL with others: a thread that wants the GIL gets it within about this (the default 5 ms
+# would eat the whole deadline).
+GIL_SWITCH_INTERVAL = 0.0002  # s
+
 # A process forked from a thread with this flag starts at SCHED_OTHER (0 where unknown).
 RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
@@ -63,25 +68,25 @@ def affinity() -> tuple[int, ...]:
         return ()
 
 
-def set_fifo(priority: int, reset_on_fork: bool = False) -> str | None:
-    """The calling thread under SCHED_FIFO at ``priority`` (1-99); None when granted, else why
-    not (the error's text). ``reset_on_fork``: a process started from this thread begins at
-    SCHED_OTHER instead of inheriting the priority."""
+def set_fifo(priority: int, reset_on_fork: bool = False, tid: int = 0) -> str | None:
+    """The calling thread (or thread ``tid``, its native id) under SCHED_FIFO at ``priority``
+    (1-99); None when granted, else why not (the error's text). ``reset_on_fork``: a process
+    started from this thread begins at SCHED_OTHER instead of inheriting the priority."""
     try:
         flags = RESET_ON_FORK if reset_on_fork else 0
-        os.sched_setscheduler(0, os.SCHED_FIFO | flags, os.sched_param(priority))
+        os.sched_setscheduler(tid, os.SCHED_FIFO | flags, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
         return str(exc)
     return None
 
 
-def normal_priority() -> None:
-    """Back to SCHED_OTHER if the calling thread runs at a real-time policy (always
-    permitted; nothing to do otherwise)."""
+def normal_priority(tid: int = 0) -> None:
+    """Back to SCHED_OTHER if the calling thread (or thread ``tid``) runs at a real-time policy
+    (always permitted; nothing to do otherwise)."""
     try:
-        policy = os.sched_getscheduler(0) & ~RESET_ON_FORK
+        policy = os.sched_getscheduler(tid) & ~RESET_ON_FORK
         if policy in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
 

@@ -26,6 +26,11 @@ class JsonLog:
         self._thread = threading.Thread(target=self._run, name="json-log", daemon=True)
         self._thread.start()
 
+    @property
+    def native_id(self) -> int | None:
+        """The logger thread's native thread id (for its scheduling policy), None if unknown."""
+        return self._thread.native_id
+
     def emit(self, level: str, event: str, **fields: Any) -> None:
         """Queue one record (cheap; safe inside the cycle)."""
         if LEVELS[level] >= self.threshold:

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import gc
 import math
+import sys
 
 import can
 import numpy as np
 
+from controller import realtime
 from controller.daemon import decision
 from controller.daemon import watchdog as W
 from controller.daemon.frames import FrameMixin
@@ -80,6 +82,7 @@ class RunMixin(FrameMixin):
         """Run until :meth:`request_stop` (signal) or a testing limit; returns the summary."""
         cfg = self.cfg
         self.rt = setup_realtime(cfg)
+        self._helpers_realtime(True)
         for w in self.rt.warnings:
             self.log.emit("warning", "realtime", detail=w)
         if cfg.realtime.gc_freeze:
@@ -189,8 +192,30 @@ class RunMixin(FrameMixin):
             self.log.emit("error", "shutdown_send_failed", error=repr(exc))
         if self.cfg.realtime.gc_freeze:
             gc.enable()
+        self._helpers_realtime(False)
         if self.worker is not None:
             self.worker.stop()
+
+    def _helpers_realtime(self, on: bool) -> None:
+        """The GIL's hand-over to the loop thread while it runs at SCHED_FIFO (``on``; off:
+        back as before). The logger thread, started before the loop took its priority, runs
+        at the loop's priority too: at SCHED_OTHER, preempted (by the solver one below the
+        loop, or ordinary load) while it holds the GIL, it would hold up the loop until it ran
+        again. And the switch interval is GIL_SWITCH_INTERVAL, so the loop gets the GIL from
+        a running holder within about that."""
+        if not self.rt.sched_fifo or (not on and not hasattr(self, "_switch_old")):
+            return
+        tid = getattr(self.log, "native_id", None)
+        if on:
+            self._switch_old = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_old, realtime.GIL_SWITCH_INTERVAL))
+            why = None if tid is None else realtime.set_fifo(self.cfg.realtime.priority, tid=tid)
+            if why is not None:
+                self.rt.warnings += (f"logger thread not at SCHED_FIFO: {why}",)
+        else:
+            sys.setswitchinterval(self._switch_old)
+            if tid is not None:
+                realtime.normal_priority(tid)
 
     def summary(self) -> dict:
         """The run's summary: the statistics, the mode and its transitions, the set-up."""

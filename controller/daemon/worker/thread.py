@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.realtime import GIL_SWITCH_INTERVAL
 from plant.state import Measurement
 
 from .ledger import RequestLedger
@@ -20,10 +21,9 @@ from .protocol import Clock, WorkerError
 from .solver import apply_realtime, build_warm_controller, controller_timing, solve_one
 from .spec import WorkerSpec
 
-# Interpreter switch interval while a solver thread runs (sys.setswitchinterval): a loop thread
-# woken at its fallback time while the solver thread executes Python bytecode gets the GIL
-# within this (default 5 ms would eat the whole deadline).
-SWITCH_INTERVAL = 0.0002
+# Interpreter switch interval while a solver thread runs: a loop thread woken at its fallback
+# time while the solver thread executes Python bytecode gets the GIL within this
+SWITCH_INTERVAL = GIL_SWITCH_INTERVAL
 READY_POLL = 0.05  # s: the longest single wait of start(wait) for the thread's readiness
 
 
