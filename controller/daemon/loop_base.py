@@ -118,6 +118,7 @@ class LoopBase:
         # waiting for an answer that never comes).
         if cfg.testing.lockstep_plant:
             wire.set_max_spread(LOCKSTEP_MAX_SPREAD)
+        self._switch_old: float | None = None  # the switch interval before the run (runloop)
         self._reuse_counter: int | None = None  # E2E counter of an encoded, unsent command
         self.on_command: Callable[[can.Message, dict], None] | None = None  # test hook
         self.on_skip: Callable[[dict], None] | None = None  # test hook: a stale state skipped

@@ -203,7 +203,7 @@ class RunMixin(FrameMixin):
         loop, or ordinary load) while it holds the GIL, it would hold up the loop until it ran
         again. And the switch interval is GIL_SWITCH_INTERVAL, so the loop gets the GIL from
         a running holder within about that."""
-        if not self.rt.sched_fifo or (not on and not hasattr(self, "_switch_old")):
+        if not self.rt.sched_fifo:
             return
         tid = getattr(self.log, "native_id", None)
         if on:
@@ -212,8 +212,9 @@ class RunMixin(FrameMixin):
             why = None if tid is None else realtime.set_fifo(self.cfg.realtime.priority, tid=tid)
             if why is not None:
                 self.rt.warnings += (f"logger thread not at SCHED_FIFO: {why}",)
-        else:
+        elif self._switch_old is not None:
             sys.setswitchinterval(self._switch_old)
+            self._switch_old = None
             if tid is not None:
                 realtime.normal_priority(tid)
 

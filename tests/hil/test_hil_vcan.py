@@ -49,14 +49,14 @@ CLI = [str(BIN / "truck-hil")] if (BIN / "truck-hil").exists() else [sys.executa
 DEADLINE = 0.004  # s, the daemon's default timing.deadline
 UML_TOL = 0.002  # s, scheduler slack on UML's one CPU
 # At most this share of the answers may be deadline fallbacks that the rig above the daemon
-# does not explain: the daemon must mostly drive the dampers. Where UML's one CPU is nearly
-# saturated (plant node, daemon and solver, recorder, canaries: a slow host, ~16 us per guest
-# syscall) the daemon and its solver alone miss 10-25 % here; on a host at ~11 us, 0.1 %.
-# How often it makes the deadline is the bench's and the soak's figure, not a pass mark here.
+# does not explain: the daemon must mostly drive the dampers, but where UML's one CPU is nearly
+# saturated (a slow host) the daemon and its solver miss deadlines on their own. How often it
+# makes the deadline is the bench's and the soak's figure (docs/soak.md), not a pass mark here.
 OWN_MISS_SHARE = 0.5
 SEND_AT = DEADLINE - 0.0005  # s, the daemon's send time (timing.deadline_margin 0.5 ms)
 DEADLINE_TAKEN_S = 0.001  # s: a deadline fallback with this much of its cycle taken by the rig
-# above the daemon (contention canary) is the rig's; skyhook's answer takes ~0.5 ms in UML
+# above the daemon (contention canary) is the rig's: skyhook's own answer needs far less than
+# the 3.5 ms to its send time
 WARMUP = 1.0  # s after the first state, not measured
 SLIP_AFTER = 0.005  # s: the plant re-bases its clock when stalled longer (no state burst)
 MAX_STATE_AGE = 0.045  # s: the daemon answers states up to this old (9 cycles < 15: no alias)
