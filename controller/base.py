@@ -22,8 +22,14 @@ ACTUATORS = (SEMI_ACTIVE, ACTIVE)
 
 
 def actuator_of(controller: object) -> str:
-    """The actuator ``controller`` (an instance or class) declares: 'semi-active' or 'active'
-    (ValueError for anything else)."""
+    """The actuator ``controller`` declares in its ``actuator`` attribute.
+
+    Args:
+        controller: a controller instance or class (no attribute: 'semi-active').
+
+    Returns:
+        'semi-active' or 'active'; ValueError for any other declared value.
+    """
     actuator = getattr(controller, "actuator", SEMI_ACTIVE)
     if actuator not in ACTUATORS:
         name = getattr(controller, "name", type(controller).__name__)
@@ -43,15 +49,28 @@ class Controller(Protocol):
 
     name: str
 
-    def reset(self) -> None: ...
+    def reset(self) -> None:
+        """Clear any internal state before a new run."""
+        ...
 
-    def command(self, meas: Measurement) -> np.ndarray: ...
+    def command(self, meas: Measurement) -> np.ndarray:
+        """The damper force demands for the measured state ``meas``.
+
+        Returns:
+            (4,) N, FL FR RL RR, positive = expanding: a demand, which the semi-active damper
+            saturates onto its passivity region.
+        """
+        ...
 
 
 def registered_actuator(name: str) -> str:
-    """The actuator registry controller ``name`` declares, without building it: its factory's
-    ``actuator`` attribute, a baseline's module ACTUATOR (controller/baselines), else
-    'semi-active' (also for a name that is not registered: the registry refuses it)."""
+    """The actuator registry controller ``name`` declares, without building it.
+
+    Returns:
+        Its factory's ``actuator`` attribute, a baseline's module ACTUATOR
+        (controller/baselines), else 'semi-active' (also for a name that is not registered:
+        the registry refuses it).
+    """
     from controller.baselines import BASELINES, actuator
     from controller.registry import CONTROLLERS
 
@@ -84,19 +103,34 @@ def _reads_oracle(controller: object) -> bool:
 
 
 def offline_only(controller: object, name: str | None = None) -> str:
-    """Why ``controller`` (an instance or class) runs only offline, '' if the truck can run it:
-    the one rule the daemon applies, at config load by name (:func:`registered_offline_only`)
-    and to what its solver built. Offline only: an active actuator (an ideal force source; no
-    damper of the truck is one), or a preview that reads the true road ahead (an oracle: no
-    sensor on a truck measures it). ``name``: for the reason (default the controller's)."""
+    """Why ``controller`` runs only offline: the one rule the daemon applies.
+
+    The daemon applies it at config load by name (:func:`registered_offline_only`) and to what
+    its solver built. Offline only: an active actuator (an ideal force source; no damper of the
+    truck is one), or a preview that reads the true road ahead (an oracle: no sensor on a truck
+    measures it).
+
+    Args:
+        controller: a controller instance or class.
+        name: the name the reason quotes (default: the controller's).
+
+    Returns:
+        The reason, or '' if the truck can run it.
+    """
     name = name if name is not None else getattr(controller, "name", type(controller).__name__)
     return _offline_reason(name, actuator_of(controller) == ACTIVE, _reads_oracle(controller))
 
 
 def registered_offline_only(name: str) -> str:
-    """:func:`offline_only` for registry controller ``name``, without building it: its declared
-    actuator (:func:`registered_actuator`) and its factory's ``preview_oracle`` ('' for a name
-    that is not registered: the registry refuses it)."""
+    """:func:`offline_only` for registry controller ``name``, without building it.
+
+    Reads its declared actuator (:func:`registered_actuator`) and its factory's
+    ``preview_oracle``.
+
+    Returns:
+        The reason, or '' if the truck can run it (also for a name that is not registered: the
+        registry refuses it).
+    """
     from controller.registry import CONTROLLERS
 
     factory = CONTROLLERS.get(name)

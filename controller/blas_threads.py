@@ -14,8 +14,13 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 
 def single_threaded_blas() -> int:
-    """Limit every BLAS/OpenMP thread pool loaded in this process to one thread (process wide,
-    until the process ends); returns the number of pools that were limited."""
+    """Limit every BLAS/OpenMP thread pool loaded in this process to one thread.
+
+    Process wide, until the process ends.
+
+    Returns:
+        The number of thread pools that were limited.
+    """
     threadpool_limits(limits=1)
     return len(threadpool_info())
 

@@ -102,7 +102,14 @@ class StateSpace:
                 raise ValueError(f"StateSpace: {len(names)} {what} names for {size} {what}s")
 
     def discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Zero-order-hold (Ad, Bd) for sample time dt (s), via the augmented matrix exponential."""
+        """Zero-order-hold discretisation via the augmented matrix exponential.
+
+        Args:
+            dt: sample time, s.
+
+        Returns:
+            (Ad (n, n), Bd (n, m)).
+        """
         n, m = self.B.shape
         aug = np.zeros((n + m, n + m))
         aug[:n, :n] = self.A
@@ -111,7 +118,14 @@ class StateSpace:
         return e[:n, :n], e[:n, n:]
 
     def frequency_response(self, f_hz: np.ndarray) -> np.ndarray:
-        """(len(f), p, m) complex transfer matrix C (jw I - A)^-1 B + D at frequencies f (Hz)."""
+        """Transfer matrix C (jw I - A)^-1 B + D, w = 2 pi f.
+
+        Args:
+            f_hz: (k,) frequencies, Hz.
+
+        Returns:
+            (k, p, m) complex, output units per input unit.
+        """
         n = self.A.shape[0]
         out = np.empty((len(f_hz), self.C.shape[0], self.B.shape[1]), dtype=complex)
         for i, f in enumerate(np.asarray(f_hz, dtype=float)):
@@ -139,8 +153,6 @@ def trailer_projection(m_t: float, i_t: float, m_s: float, i_s: float, l2: float
                        l3: float) -> TrailerProjection:
     """Thesis Eq. 2.13-2.17: project a semitrailer body pinned at the fifth wheel onto the chassis.
 
-    m_t, i_t: tractor chassis mass and pitch inertia; m_s, i_s: trailer body mass and pitch
-    inertia; l2: fifth wheel behind the chassis CoG; l3: trailer CoG behind the kingpin (m).
     Reading of the garbled equations: m_t z_t'' = F - R, I_t theta_t'' = M - l2 R,
     m_s z_s'' = R, I_s theta_s'' = -l3 R, and the pin (2.13) z_t'' + l2 theta_t'' = z_s'' - l3
     theta_s''. Eliminating R gives R = m_e (z_t'' + l2 theta_t'') with
@@ -149,6 +161,12 @@ def trailer_projection(m_t: float, i_t: float, m_s: float, i_s: float, l2: float
     decouples (Eq. 2.15) and Eq. 2.17 reads m_t <- m_t + m_e,
     I_t <- I_t + I_s m_s m_t l2^2 / (m_s m_t l3^2 + I_s (m_s + m_t)) = I_t + m_e m_t l2^2/(m_t+m_e),
     l_t1 <- l_t1 + dl. That is a point mass m_e at the fifth wheel; l3 = 0 gives m_e = m_s.
+
+    Args:
+        m_t, i_t: tractor chassis mass, kg, and pitch inertia, kg*m^2.
+        m_s, i_s: trailer body mass, kg, and pitch inertia, kg*m^2.
+        l2: fifth wheel behind the chassis CoG, m.
+        l3: trailer CoG behind the kingpin, m.
     """
     if i_s <= 0 and l3 != 0:
         raise ValueError("trailer_projection: i_s must be positive when l3 != 0")
@@ -214,7 +232,15 @@ class DesignOptions:
 
 
 def skb_matrix(s: np.ndarray, g: Geometry) -> np.ndarray:
-    """Thesis Eq. 2.5: the 11x11 stiffness (s = k_pars) or damping (s = b_pars) matrix."""
+    """Thesis Eq. 2.5: the stiffness (s = k_pars) or damping (s = b_pars) matrix S_kb(s).
+
+    Args:
+        s: (12,) in Eq. 2.3 order: N/m and N*m/rad (or N*s/m and N*m*s/rad).
+        g: lengths of the design model.
+
+    Returns:
+        (11, 11) symmetric, over x~_DoF of Eq. 2.2.
+    """
     s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11, s12 = np.asarray(s, dtype=float)
     w, v = g.w12, g.w34
     S = np.zeros((N_DOF, N_DOF))
@@ -232,7 +258,11 @@ def skb_matrix(s: np.ndarray, g: Geometry) -> np.ndarray:
 
 
 def gu_matrix(g: Geometry) -> np.ndarray:
-    """Thesis Eq. 2.6, G_u (11x4): generalised forces of the four damper forces."""
+    """Thesis Eq. 2.6: G_u, the generalised forces of the four damper forces.
+
+    Returns:
+        (11, 4): force (N) or moment (N*m) on x~_DoF per N of u, FL FR RL RR.
+    """
     G = np.zeros((N_DOF, 4))
     G[_Z12, :2] = -1.0
     G[_P12, :2] = [-g.ws12, g.ws12]
@@ -246,8 +276,15 @@ def gu_matrix(g: Geometry) -> np.ndarray:
 
 
 def gr_matrix(k: np.ndarray, g: Geometry) -> np.ndarray:
-    """Thesis Eq. 2.6, G_r (11x4) for road heights; with tyre damping c in place of k it is the
-    road-rate matrix."""
+    """Thesis Eq. 2.6: G_r, the generalised forces of the road heights under the tractor wheels.
+
+    Args:
+        k: (>= 4,) tyre stiffnesses FL FR RL RR first, N/m (k_pars); with the tyre damping
+            (N*s/m) in place of k the result is the road-rate matrix.
+
+    Returns:
+        (11, 4): force (N) or moment (N*m) per m of road height (per m/s of road rate).
+    """
     k1, k2, k3, k4 = np.asarray(k, dtype=float)[:4]
     G = np.zeros((N_DOF, 4))
     G[_Z12, :2] = [k1, k2]
@@ -258,7 +295,11 @@ def gr_matrix(k: np.ndarray, g: Geometry) -> np.ndarray:
 
 
 def transformation_matrix(g: Geometry) -> np.ndarray:
-    """Thesis Eq. 2.10: T (22x22) with x = T x~ (plant/state.py relative state from Eq. 2.2)."""
+    """Thesis Eq. 2.10: T with x = T x~ (the plant/state.py relative state from Eq. 2.2's x~).
+
+    Returns:
+        (22, 22) block-diagonal: the 11x11 Td for the positions and for the rates.
+    """
     Td = np.zeros((N_DOF, N_DOF))
     # y_i = chassis point - axle point at damper i (left dampers at +w_s).
     Td[0, [_ZT, _PTF, _TT, _Z12, _P12]] = [1, g.ws12, -g.lt1, -1, -g.ws12]
@@ -292,12 +333,27 @@ class DesignModel:
 
     # -- Eq. 2.7-2.9 in absolute coordinates ----------------------------------------------
     def b_pars(self, cb: float) -> np.ndarray:
-        """Damping vector b_pars for passive-damper scale c_b (0: semi-active, 1: passive)."""
+        """Damping vector b_pars (Eq. 2.3 order) for passive-damper scale c_b.
+
+        Args:
+            cb: c_b; 0: semi-active (the dampers are the input), 1: passive dampers in place.
+
+        Returns:
+            (12,) N*s/m and N*m*s/rad.
+        """
         return self.b_fixed + cb * self.b_damper
 
     def absolute(self, cb: float = 0.0) -> tuple[StateSpace, np.ndarray, np.ndarray]:
-        """(sys, B_r, B_rdot): Eq. 2.8 in x~ with inputs u, plus road-height and road-rate
-        input matrices. Outputs Eq. 2.9 in SI units; road feedthroughs via :meth:`road_feedthrough`.
+        """Eq. 2.8 in x~ with inputs u, plus the road-height and road-rate input matrices.
+
+        Outputs Eq. 2.9 in SI units; road feedthroughs via :meth:`road_feedthrough`.
+
+        Args:
+            cb: passive-damper scale c_b (b_pars).
+
+        Returns:
+            (sys, B_r, B_rdot): sys with 22 states, inputs u (4,) N and the 21 OUTPUT_NAMES;
+            B_r (22, 4) per m of road height, B_rdot (22, 4) per m/s of road rate.
         """
         g = self.geometry
         Minv = np.linalg.inv(self.mass_matrix)
@@ -347,7 +403,14 @@ class DesignModel:
         return R
 
     def road_feedthrough(self, cb: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(D_r, D_rdot) (21x4): direct road-height and road-rate terms of the outputs."""
+        """Direct road-height and road-rate terms of the outputs (Eq. 2.9).
+
+        Args:
+            cb: passive-damper scale c_b (b_pars).
+
+        Returns:
+            (D_r, D_rdot), each (21, 4): per m of road height and per m/s of road rate.
+        """
         _, Br, Brd = self.absolute(cb)
         Dr, Drd = np.zeros((N_OUTPUTS, 4)), np.zeros((N_OUTPUTS, 4))
         Dr[Y_TIRE] = np.diag(self.k_pars[:4])
@@ -362,7 +425,11 @@ class DesignModel:
         return transformation_matrix(self.geometry)
 
     def relative(self, cb: float = 0.0) -> StateSpace:
-        """Eq. 2.11: the system in the relative state x = T x~ of plant/state.py (SI units)."""
+        """Eq. 2.11: the system in the relative state x = T x~ of plant/state.py (SI units).
+
+        Args:
+            cb: passive-damper scale c_b (b_pars).
+        """
         sys, _, _ = self.absolute(cb)
         T = self.transformation()
         Ti = np.linalg.inv(T)
@@ -370,13 +437,24 @@ class DesignModel:
                           INPUT_NAMES, OUTPUT_NAMES)
 
     def relative_road(self, cb: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """(B_r, B_rdot) in the relative state (22x4 each), SI units."""
+        """Road-height and road-rate input matrices in the relative state.
+
+        Args:
+            cb: passive-damper scale c_b (b_pars).
+
+        Returns:
+            (B_r, B_rdot), each (22, 4): per m of road height and per m/s of road rate.
+        """
         _, Br, Brd = self.absolute(cb)
         T = self.transformation()
         return T @ Br, T @ Brd
 
     def normalised(self, cb: float = 0.0) -> StateSpace:
-        """Eq. 2.12: relative system with inputs u/u_max and outputs y/y_max (states in SI)."""
+        """Eq. 2.12: relative system with inputs u/u_max and outputs y/y_max (states in SI).
+
+        Args:
+            cb: passive-damper scale c_b (b_pars).
+        """
         sys = self.relative(cb)
         su = self.maxima.u * np.ones(4)
         sy = self.maxima.outputs()
@@ -386,7 +464,16 @@ class DesignModel:
 
 def build_design_model(params: TruckParams, options: DesignOptions | None = None,
                        maxima: Maxima | None = None) -> DesignModel:
-    """Read a parameter file into the design model (units SI, positions per Table B.4)."""
+    """Read a parameter file into the design model (units SI, positions per Table B.4).
+
+    Args:
+        params: the truck the model describes (``--design-params``).
+        options: how the trailer is read (default DesignOptions()).
+        maxima: normalisation maxima of Eq. 2.12 (default Table B.2).
+
+    Raises:
+        ValueError: options.trailer is not kingpin, free or none.
+    """
     o = options or DesignOptions()
     p, s, t, ch = params, params.suspension, params.trailer, params.chassis
     L = p.geometry.wheelbase
@@ -432,7 +519,11 @@ def build_design_model(params: TruckParams, options: DesignOptions | None = None
 
 
 def gravity_forces(model: DesignModel) -> np.ndarray:
-    """(11,) generalised gravity forces on x~_DoF (N, N*m); pitch about the apparent CoG is 0."""
+    """Generalised gravity forces on x~_DoF of the model.
+
+    Returns:
+        (11,) N on the heave DoFs; 0 on the rotations (pitch about the apparent CoG is 0).
+    """
     g = model.params.gravity
     m = np.diag(model.mass_matrix)
     f = np.zeros(N_DOF)
@@ -442,13 +533,21 @@ def gravity_forces(model: DesignModel) -> np.ndarray:
 
 
 def static_deflection(model: DesignModel) -> np.ndarray:
-    """(11,) static displacement x~_DoF under gravity from the unloaded springs (m, rad)."""
+    """Static displacement x~_DoF of the model under gravity from the unloaded springs.
+
+    Returns:
+        (11,) m (heave) and rad (roll, pitch).
+    """
     K = skb_matrix(model.k_pars, model.geometry)
     return np.linalg.solve(K, -gravity_forces(model))
 
 
 def natural_frequencies(model: DesignModel) -> np.ndarray:
-    """Undamped natural frequencies (Hz) of the design model, ascending."""
+    """Undamped natural frequencies of the design model.
+
+    Returns:
+        (11,) Hz, ascending.
+    """
     K = skb_matrix(model.k_pars, model.geometry)
     w2 = scipy.linalg.eigvalsh(-K, model.mass_matrix)
     return np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi)

@@ -39,7 +39,14 @@ class LinearRoadSystem:
     Drd: np.ndarray
 
     def frf(self, f_hz: np.ndarray) -> np.ndarray:
-        """(len(f), 3, 4) complex responses OUTPUTS x INPUTS (wheel of the input for defl/tyre)."""
+        """Frequency responses OUTPUTS x INPUTS (defl and tyre at the input's wheel).
+
+        Args:
+            f_hz: (k,) frequencies, Hz.
+
+        Returns:
+            (k, 3, 4) complex: m, N or m/s^2 per m of road height or per N of damper force.
+        """
         n = self.A.shape[0]
         out = np.empty((len(f_hz), 3, 4), dtype=complex)
         wheel = (0, 2, 0, 2)
@@ -56,7 +63,11 @@ class LinearRoadSystem:
 
 
 def design_linear_system(model: DesignModel, cb: float = 1.0) -> LinearRoadSystem:
-    """The design model (Eq. 2.8-2.9, relative states) as a LinearRoadSystem."""
+    """The design model (Eq. 2.8-2.9, relative states) as a LinearRoadSystem.
+
+    Args:
+        cb: passive-damper scale c_b (1: passive dampers in place, the FRF comparison's case).
+    """
     sys = model.relative(cb)
     Br, Brd = model.relative_road(cb)
     Dr, Drd = model.road_feedthrough(cb)
@@ -72,6 +83,9 @@ def plant_linear_system(plant) -> LinearRoadSystem:
     q'' = M^-1 [(K - T^T k T) q + (C - T^T c T) q' + T^T (k r + c r') + D^T u] with T the tyre
     contact rows and D the damper rows (plant/truck_model.py); outputs y = D q, tyre force
     k (r - T q) + c (r' - T q'), and the cab CoG heave acceleration.
+
+    Raises:
+        ValueError: the plant's dampers are not passive.
     """
     if plant.mode != "passive":
         raise ValueError("plant_linear_system: build the plant with dampers='passive'")
@@ -104,13 +118,26 @@ def plant_linear_system(plant) -> LinearRoadSystem:
 
 
 def band_log_error(H_ref: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """(3, 4) median |log10 |H| - log10 |H_ref|| over the frequency axis (decades)."""
+    """Median |log10 |H| - log10 |H_ref|| over the frequency axis.
+
+    Args:
+        H_ref, H: (k, 3, 4) responses (LinearRoadSystem.frf).
+
+    Returns:
+        (3, 4) decades.
+    """
     return np.median(np.abs(np.log10(np.abs(H) + 1e-300) - np.log10(np.abs(H_ref) + 1e-300)),
                      axis=0)
 
 
 def plot_frf(f_hz: np.ndarray, curves: dict[str, np.ndarray], path: str) -> None:
-    """Save a 3x4 grid of magnitude plots (rows OUTPUTS, columns INPUTS) to path (PNG)."""
+    """Save a 3x4 grid of magnitude plots (rows OUTPUTS, columns INPUTS) as a PNG.
+
+    Args:
+        f_hz: (k,) frequencies, Hz.
+        curves: label -> (k, 3, 4) response (LinearRoadSystem.frf).
+        path: the PNG file.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

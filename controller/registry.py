@@ -33,6 +33,7 @@ def _baseline(name: str) -> Factory:
     """Factory for a baseline controller (imported lazily: start-up stays cheap)."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
+        """The baseline for truck ``params`` with the baseline's ``design`` options."""
         from controller.baselines import make
 
         return make(name, params, design)
@@ -44,6 +45,7 @@ def _mpc(solver: str) -> Factory:
     """Factory for the MPC with the given solver path ('ipm' or 'osqp'), imported lazily."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
+        """The MPC on this solver for truck ``params``; ``design``: None, TruckParams or dict."""
         from controller.mpc import make_mpc
 
         return make_mpc(params, design, solver)
@@ -61,6 +63,7 @@ def _mpc_preview(kind: str) -> Factory:
     (with preview the exact answer is worth it over the 8-iteration IP: docs/control.md)."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
+        """The preview MPC for truck ``params``; ``design``: options dict, TruckParams or None."""
         from controller.mpc import make_mpc
         from controller.mpc.formulation import PRESETS
 
@@ -103,7 +106,16 @@ CONTROLLERS: dict[str, Factory] = {
 
 
 def make_controller(name: str, params: TruckParams, design_params: Any = None) -> Controller:
-    """Build the controller registered under ``name`` (ValueError lists the known names)."""
+    """Build the controller registered under ``name``.
+
+    Args:
+        name: a key of CONTROLLERS (ValueError lists the known names).
+        params: the truck (plant) parameter set.
+        design_params: what the controller designs from (module docstring), or None.
+
+    Returns:
+        The controller (TypeError if the factory returned no Controller).
+    """
     try:
         factory = CONTROLLERS[name]
     except KeyError:

@@ -28,6 +28,7 @@ class Ring:
         self.i = 0  # samples put so far (the next one goes to i mod size)
 
     def put(self, x: float) -> None:
+        """Add sample ``x``, overwriting the oldest once the ring is full."""
         self.buf[self.i % self.buf.shape[0]] = x
         self.i += 1
 

@@ -27,12 +27,14 @@ class PassiveController:
 
     @classmethod
     def from_params(cls, params: TruckParams) -> PassiveController:
+        """The passive damper of truck ``params`` (suspension front/rear damping, N s/m)."""
         return cls(passive_coefficients(params))
 
     def reset(self) -> None:
         """Stateless."""
 
     def command(self, meas: Measurement) -> np.ndarray:
+        """(4,) N, FL FR RL RR: -c_pass * v at the measured damper velocities (m/s) of ``meas``."""
         return -self.coefficients * meas.damper_velocity
 
 
@@ -53,4 +55,5 @@ class ConstantForceController:
         """Stateless."""
 
     def command(self, meas: Measurement) -> np.ndarray:
+        """(4,) N, FL FR RL RR: a copy of the constant demand, whatever ``meas``."""
         return np.array(self.force, dtype=float)

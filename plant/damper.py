@@ -57,23 +57,48 @@ DAMPER_MODES = ("semi-active", "passive", "active")
 
 
 def passive_coefficients(params: TruckParams) -> np.ndarray:
-    """(4,) passive damping coefficients, N*s/m (FL, FR, RL, RR)."""
+    """Passive damping coefficients c_pass of the four tractor dampers.
+
+    Returns:
+        (4,) N*s/m, FL FR RL RR: suspension.front_damping (FL, FR), rear_damping (RL, RR).
+    """
     s = params.suspension
     return np.array([s.front_damping, s.front_damping, s.rear_damping, s.rear_damping])
 
 
 def passive_blowoff_forces(params: TruckParams) -> np.ndarray:
-    """(4,) blow-off force F_b of the passive dampers, N (FL, FR, RL, RR)."""
+    """Blow-off force F_b of the four passive dampers.
+
+    Returns:
+        (4,) N, FL FR RL RR: suspension.damper_blowoff_force for each.
+    """
     return np.full(4, params.suspension.damper_blowoff_force)
 
 
 def passive_force(v: np.ndarray, c_pass: np.ndarray, f_blowoff: np.ndarray) -> np.ndarray:
-    """Passive damper force u = -clip(c_pass v, -F_b, F_b), N (broadcasts over (..., 4))."""
+    """Passive damper force u = -clip(c_pass v, -F_b, F_b) (digressive, ideal blow-off valve).
+
+    Args:
+        v: (..., 4) damper velocity, m/s (positive = extension).
+        c_pass: (4,) damping coefficients, N*s/m (passive_coefficients).
+        f_blowoff: (4,) blow-off forces F_b, N (passive_blowoff_forces).
+
+    Returns:
+        (..., 4) force, N (positive = expanding).
+    """
     return -np.clip(c_pass * np.asarray(v, dtype=float), -f_blowoff, f_blowoff)
 
 
 def active_force(w: np.ndarray, f_max: float) -> np.ndarray:
-    """Ideal active actuator: the lagged demand w clipped to +-f_max, N (no passivity limit)."""
+    """Ideal active actuator: the lagged demand clipped to +-f_max (no passivity limit).
+
+    Args:
+        w: (..., 4) lagged demand, N.
+        f_max: force limit, N.
+
+    Returns:
+        (..., 4) force, N.
+    """
     return np.clip(np.asarray(w, dtype=float), -f_max, f_max)
 
 
@@ -87,11 +112,20 @@ class SemiActiveDamper:
 
     @classmethod
     def from_params(cls, params: TruckParams) -> SemiActiveDamper:
+        """The dampers of ``params.dampers``: region, lag time constant, fail-safe coefficient."""
         d = params.dampers
         return cls(PassivityRegion.from_params(d), d.time_constant, d.failsafe_coefficient)
 
     def saturate_fast(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """Algorithm 1: admissible force nearest to the (lagged) demand w at velocity v, N."""
+        """Algorithm 1: the admissible force nearest to the (lagged) demand at velocity v.
+
+        Args:
+            v: (..., 4) damper velocity, m/s.
+            w: (..., 4) lagged demand, N.
+
+        Returns:
+            (..., 4) force, N, inside the passivity region (u v <= 0).
+        """
         r = self.region
         av = np.abs(v)
         hi = r.f_max * np.tanh(av * (r.c_max / r.f_max))
@@ -100,7 +134,14 @@ class SemiActiveDamper:
         return -sg * np.minimum(np.maximum(-sg * w, lo), hi)
 
     def saturator(self, n: int = 4):
-        """A faster saturate_fast for (n,) arrays (constants as arrays, fewer temporaries)."""
+        """A faster saturate_fast for (n,) arrays (constants as arrays, fewer temporaries).
+
+        Args:
+            n: length of the v and w arrays the returned function takes.
+
+        Returns:
+            sat(v, w): the saturate_fast force, N, for (n,) v in m/s and (n,) w in N.
+        """
         r = self.region
         f_max, k = np.full(n, r.f_max), np.full(n, r.c_max / r.f_max)
         c_min = np.full(n, r.c_min)
@@ -108,6 +149,7 @@ class SemiActiveDamper:
         minimum, maximum, negative = np.minimum, np.maximum, np.negative
 
         def sat(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+            """saturate_fast(v, w) for (n,) v (m/s) and w (N): the admissible force, N."""
             av = absolute(v)
             hi = f_max * tanh(av * k)
             lo = minimum(c_min * av, hi)
@@ -117,14 +159,37 @@ class SemiActiveDamper:
         return sat
 
     def failsafe_demand(self, v: np.ndarray) -> np.ndarray:
-        """Demand used when no valid command is present: passive emulation, N."""
+        """Demand used when no valid command is present: passive emulation -c_fs v.
+
+        Args:
+            v: (..., 4) damper velocity, m/s.
+
+        Returns:
+            (..., 4) demand, N (c_fs = dampers.failsafe_coefficient).
+        """
         return -self.failsafe_coefficient * np.asarray(v, dtype=float)
 
     def target(self, command: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """The demand the lag tracks: the command where finite, else the fail-safe demand."""
+        """The demand the lag tracks: the command where finite, else the fail-safe demand.
+
+        Args:
+            command: (..., 4) N; NaN or inf entries select the fail-safe demand.
+            v: (..., 4) damper velocity, m/s.
+
+        Returns:
+            (..., 4) demand, N.
+        """
         command = np.asarray(command, dtype=float)
         return np.where(np.isfinite(command), command, self.failsafe_demand(v))
 
     def lag_rate(self, w: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """dw/dt of the first-order demand lag, N/s."""
+        """dw/dt = (target - w) / tau of the first-order demand lag.
+
+        Args:
+            w: (..., 4) lagged demand, N.
+            target: (..., 4) demand the lag tracks, N (target()).
+
+        Returns:
+            (..., 4) dw/dt, N/s.
+        """
         return (target - w) * (1.0 / self.time_constant)

@@ -62,4 +62,5 @@ class Excitation:
 
     @property
     def duration(self) -> float:
+        """Time of the last sample, s (0 for an empty grid)."""
         return float(self.t[-1]) if self.t.size else 0.0

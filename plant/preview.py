@@ -132,7 +132,15 @@ class PreviewParams:
 
 
 def preview_from_dict(raw: Any, path: str = "<dict>") -> PreviewParams:
-    """Validate a parsed preview-sensor mapping (raises ParamsError naming file, key, value)."""
+    """Validate a parsed preview-sensor mapping and build PreviewParams.
+
+    Args:
+        raw: the parsed YAML (the keys of plant/params/preview.yaml).
+        path: the source's name in error messages.
+
+    Raises:
+        ParamsError: naming the file, the key and the value.
+    """
     if not isinstance(raw, dict):
         raise ParamsError(f"{path}: top level must be a mapping")
     missing = [k for k in _KEYS if k not in raw]
@@ -157,7 +165,14 @@ def preview_from_dict(raw: Any, path: str = "<dict>") -> PreviewParams:
 
 
 def load_preview(path: str | Path | None = None) -> PreviewParams:
-    """Load a preview-sensor YAML (default plant/params/preview.yaml); raise ParamsError."""
+    """Load a preview-sensor YAML file.
+
+    Args:
+        path: the file (default plant/params/preview.yaml).
+
+    Raises:
+        ParamsError: the file is unreadable, not YAML or invalid.
+    """
     p = Path(path) if path is not None else DEFAULT_PREVIEW
     return preview_from_dict(read_yaml(p, ParamsError, "preview sensor file"), str(p))
 
@@ -173,11 +188,19 @@ class RoadAhead:
         self.front = excitation.road[:, :2].T  # (2, N): FL = left track, FR = right track
 
     def position(self, t: float) -> float:
-        """m, front-axle road coordinate at time t (0 at the start of the load case)."""
+        """Front-axle road coordinate, m, at time t, s (0 at the start of the load case)."""
         return float(np.interp(t, self.t, self.x))
 
     def heights(self, t: float, s: np.ndarray) -> np.ndarray:
-        """(2, len(s)) m, true road heights at distances s (m) ahead of the front axle at t."""
+        """True road heights ahead of the front axle (Eq. P.1).
+
+        Args:
+            t: s.
+            s: (k,) distances ahead of the front axle's position at t, m.
+
+        Returns:
+            (2, k) m: left (row 0) and right (row 1) wheel track.
+        """
         target = self.position(t) + np.asarray(s, dtype=float)
         # instant at which the front axle reaches each target (x is non-decreasing; at a
         # standstill np.interp picks one of the equal-x instants: same road height there)
@@ -196,16 +219,16 @@ class PreviewSensor:
         self._cache: tuple[int, RoadPreview] | None = None
 
     def index_at(self, t: float) -> int:
-        """Index i of the newest profile delivered by time t (Eq. P.2), -1 before the first."""
+        """Index i of the newest profile delivered by time t, s (Eq. P.2); < 0 before the first."""
         p = self.params
         return int(math.floor((t - p.latency) * p.update_rate + _EPS))
 
     def measure_time(self, i: int) -> float:
-        """s, when profile i is measured."""
+        """Time profile i is measured, s: t_i = i / update_rate (Eq. P.2)."""
         return i / self.params.update_rate
 
     def profile(self, i: int) -> RoadPreview:
-        """Profile i (Eq. P.2, P.3), deterministic in (seed, i)."""
+        """Profile i (Eq. P.2, P.3), measured at measure_time(i); deterministic in (seed, i)."""
         if self._cache is not None and self._cache[0] == i:
             return self._cache[1]
         p = self.params
@@ -222,7 +245,7 @@ class PreviewSensor:
         return out
 
     def latest(self, t: float) -> RoadPreview | None:
-        """The newest profile delivered by time t (None before the first delivery)."""
+        """The newest profile delivered by time t, s (None before the first; oracle: exact at t)."""
         if self.params.oracle:
             return RoadPreview(t=float(t), ds=self.params.spacing,
                                heights=self.road.heights(float(t), self.s), valid=True)
@@ -232,7 +255,14 @@ class PreviewSensor:
 
 def sensor_for(preview: PreviewSensor | PreviewParams | None,
                excitation: Excitation) -> PreviewSensor | None:
-    """A sensor on ``excitation`` from settings (a new PreviewSensor) or a sensor (as is)."""
+    """A sensor on ``excitation``: a new PreviewSensor from settings, a sensor as it is.
+
+    Args:
+        preview: settings, a sensor, or None (no sensor: returns None).
+
+    Raises:
+        TypeError: preview is none of these.
+    """
     if preview is None or isinstance(preview, PreviewSensor):
         return preview
     if isinstance(preview, PreviewParams):

@@ -57,7 +57,14 @@ class RoadError(ValueError):
 
 
 def road_class_gd(road_class: str) -> float:
-    """Gd(n0) in m^3 of an ISO 8608 class 'A'..'H' (geometric mean of the class)."""
+    """Gd(n0) of an ISO 8608 class (the geometric mean of the class).
+
+    Args:
+        road_class: 'A'..'H' (case and surrounding blanks ignored).
+
+    Returns:
+        Gd(n0), m^3, at n0 = N0 = 0.1 cycles/m.
+    """
     key = str(road_class).strip().upper()
     if key not in GD_N0:
         raise RoadError(f"road class {road_class!r} is not an ISO 8608 class "
@@ -66,7 +73,15 @@ def road_class_gd(road_class: str) -> float:
 
 
 def iso8608_psd(n: np.ndarray | float, road_class: str = "B") -> np.ndarray:
-    """One-sided displacement PSD Gd(n) in m^3 (= m^2 per cycle/m) at spatial frequency n."""
+    """One-sided ISO 8608 displacement PSD Gd(n) = Gd(n0) (n / n0)^-w, w = 2.
+
+    Args:
+        n: spatial frequency, cycles/m (any shape).
+        road_class: 'A'..'H'.
+
+    Returns:
+        Gd(n), m^3 (= m^2 per cycle/m), of n's shape.
+    """
     n = np.asarray(n, dtype=float)
     return road_class_gd(road_class) * (n / N0) ** (-WAVINESS)
 
@@ -75,6 +90,13 @@ def isotropic_coherence(n: np.ndarray | float, track_width: float) -> np.ndarray
     """Normalised L/R cross-spectrum gamma(n) = 2 pi n B K1(2 pi n B) (isotropic road, w = 2).
 
     gamma -> 1 as n -> 0 (long waves hit both tracks alike) and decays to ~0 for n*B >> 1.
+
+    Args:
+        n: spatial frequency, cycles/m (any shape).
+        track_width: B, distance between the two tracks, m.
+
+    Returns:
+        gamma, of n's shape, clipped to [0, 1].
     """
     n = np.asarray(n, dtype=float)
     arg = 2.0 * np.pi * n * float(track_width)
@@ -98,6 +120,7 @@ class TwoTrackRoad:
 
     @property
     def length(self) -> float:
+        """Length of the grid, m (the last point is at x0 + length)."""
         return self.dx * (self.z.shape[1] - 1)
 
     def _interp(self, arr: np.ndarray, x: np.ndarray, side: int) -> np.ndarray:
@@ -106,11 +129,25 @@ class TwoTrackRoad:
         return np.interp(x, grid, arr[side], left=0.0, right=0.0)
 
     def height(self, x: np.ndarray, side: int) -> np.ndarray:
-        """Road height (m) of track `side` at road coordinates x (m)."""
+        """Road height of track ``side`` (0 = left, 1 = right), linear between grid points.
+
+        Args:
+            x: road coordinates, m (any shape).
+
+        Returns:
+            Height, m, of x's shape (0 outside the grid).
+        """
         return self._interp(self.z, x, side)
 
     def slope(self, x: np.ndarray, side: int) -> np.ndarray:
-        """Road slope dz/dx (m/m) of track `side` at x; the road rate is slope * speed."""
+        """Road slope dz/dx of track ``side`` (0 = left, 1 = right); road rate = slope * speed.
+
+        Args:
+            x: road coordinates, m (any shape).
+
+        Returns:
+            Slope, m/m, of x's shape (0 outside the grid).
+        """
         return self._interp(self.dzdx, x, side)
 
 
@@ -127,11 +164,19 @@ def _grid_step(n_max: float, dx: float | None) -> float:
 def iso8608_road(length: float, *, road_class: str = "B", track_width: float = 2.0, seed: int = 0,
                  n_min: float = N_MIN, n_max: float = N_MAX, dx: float | None = None,
                  coherent: bool = True) -> TwoTrackRoad:
-    """Synthesise a two-track ISO 8608 road of at least `length` metres starting at x = 0.
+    """Synthesise a two-track ISO 8608 road of at least ``length`` starting at x = 0.
 
-    road_class 'A'..'H'; track_width B (m) sets the L/R coherence (coherent=False: independent
-    tracks). seed makes it reproducible (numpy default_rng). The profile is periodic with period
-    L_p >= length + 1/n_min, so every frequency of the band is represented.
+    The profile is periodic with period L_p >= length + 1/n_min, so every frequency of the band
+    is represented.
+
+    Args:
+        length: m.
+        road_class: 'A'..'H'.
+        track_width: B, m: sets the L/R coherence.
+        seed: of numpy's default_rng (a reproducible road).
+        n_min, n_max: synthesis band, cycles/m.
+        dx: grid step, m, below 1/(2 n_max) (default: 40 points per shortest wavelength).
+        coherent: False gives independent tracks.
     """
     gd0 = road_class_gd(road_class)
     if not (np.isfinite(length) and length > 0):
@@ -169,17 +214,33 @@ def iso8608_road(length: float, *, road_class: str = "B", track_width: float = 2
 
 def sum_of_sinusoids(x: np.ndarray, n: np.ndarray, amp: np.ndarray,
                      phase: np.ndarray) -> np.ndarray:
-    """Direct evaluation sum_i amp_i cos(2 pi n_i x + phase_i) (reference for tests), m."""
+    """Direct evaluation sum_i amp_i cos(2 pi n_i x + phase_i) (reference for tests).
+
+    Args:
+        x: (M,) road coordinates, m.
+        n: (K,) spatial frequencies, cycles/m; amp: (K,) amplitudes, m; phase: (K,) rad.
+
+    Returns:
+        (M,) heights, m.
+    """
     x = np.asarray(x, dtype=float)
     return np.cos(2.0 * np.pi * np.outer(x, n) + phase) @ amp
 
 
 def bump_profile(x: np.ndarray, *, start: float, length: float = BUMP_LENGTH,
                  height: float = BUMP_HEIGHT) -> tuple[np.ndarray, np.ndarray]:
-    """Raised half-cosine bump (thesis 4.1.1) at road coordinates x: (height m, slope m/m).
+    """Raised half-cosine bump (thesis 4.1.1) at road coordinates x.
 
     z = height/2 * (1 - cos(2 pi (x - start) / length)) for start <= x <= start + length, else 0:
-    rises smoothly from 0 to `height` (80 mm peak-to-peak) and back, with continuous slope.
+    rises smoothly from 0 to ``height`` (default 80 mm) and back, with continuous slope.
+
+    Args:
+        x: road coordinates, m (any shape).
+        start, length: where the bump begins and its length along the road, m.
+        height: peak height, m.
+
+    Returns:
+        (z in m, slope dz/dx in m/m), each of x's shape.
     """
     if length <= 0 or height < 0:
         raise RoadError(f"bump needs length > 0 and height >= 0, got {length!r} m, {height!r} m")
@@ -192,10 +253,13 @@ def bump_profile(x: np.ndarray, *, start: float, length: float = BUMP_LENGTH,
 
 
 def axle_offsets(params: TruckParams) -> np.ndarray:
-    """(5,) distance (m) of each axle behind the tractor front axle: front, drive, trailer 1..3.
+    """Distance of each axle behind the tractor front axle.
 
     Trailer axle group centre = fifth wheel + kingpin_to_axles; its three axles are one
     axle_spacing apart around that centre (straight driving, articulation angle 0).
+
+    Returns:
+        (5,) m: front, drive, trailer 1..3.
     """
     g, tr = params.geometry, params.trailer
     centre = g.fifth_wheel_x + tr.kingpin_to_axles
@@ -203,15 +267,26 @@ def axle_offsets(params: TruckParams) -> np.ndarray:
 
 
 def wheel_offsets(params: TruckParams) -> tuple[np.ndarray, np.ndarray]:
-    """Per wheel in WHEEL_NAMES order: (offset behind the front axle m, side 0=left/1=right)."""
+    """Where each wheel runs, in WHEEL_NAMES order (plant/excitation.py).
+
+    Returns:
+        (offsets, sides), each (10,): m behind the front axle; track 0 = left, 1 = right.
+    """
     axles = axle_offsets(params)
     return np.repeat(axles, 2), np.tile([0, 1], axles.size)
 
 
 def fade_in(x: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
-    """Raised-cosine taper 0 -> 1 over 0 <= x <= length (m) and its derivative (1/m).
+    """Raised-cosine taper 0 -> 1 over 0 <= x <= length and its derivative.
 
     Used to start a random road without a height step at x = 0 (the truck leaves a flat road).
+
+    Args:
+        x: road coordinates, m (any shape).
+        length: taper length, m (<= 0: a step at x = 0).
+
+    Returns:
+        (w, dw/dx in 1/m), each of x's shape.
     """
     x = np.asarray(x, dtype=float)
     if length <= 0:

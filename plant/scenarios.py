@@ -95,20 +95,30 @@ def _road_from_profile(s: np.ndarray, speed: np.ndarray, params: TruckParams,
 
 def braking_profile(t: np.ndarray, t0: float, v0: float, stop_time: float,
                     ramp: float = BRAKE_RAMP) -> tuple[np.ndarray, np.ndarray]:
-    """Jerk-limited stop from v0 (m/s) at t0 to 0 at t0 + stop_time: (speed m/s, accel m/s^2).
+    """Jerk-limited stop from v0 at t0 to standstill at t0 + stop_time.
 
-    Deceleration shape r(tau) in [0, 1]: raised-cosine rise over `ramp`, plateau, raised-cosine
+    Deceleration shape r(tau) in [0, 1]: raised-cosine rise over ``ramp``, plateau, raised-cosine
     fall to 0 at stop_time; peak a = v0 / (stop_time - ramp) so that speed hits 0 exactly there.
     Speed is the analytic integral of the acceleration; before t0 it is v0, after the stop 0.
+
+    Args:
+        t: time, s (any shape).
+        t0: start of braking, s; v0: initial speed, m/s; stop_time: s.
+        ramp: rise and fall time of the deceleration, s (at most stop_time / 2 is used).
+
+    Returns:
+        (speed in m/s, acceleration in m/s^2, negative while braking), each of t's shape.
     """
     ramp = min(ramp, 0.5 * stop_time)
     a_peak = v0 / (stop_time - ramp)
     tau = np.asarray(t, dtype=float) - t0
 
     def ramp_int(u: np.ndarray) -> np.ndarray:  # integral of 0.5(1 - cos(pi s / ramp)) ds, 0..u
+        """Integral of shape() over [0, u], u in s (result in s)."""
         return 0.5 * (u - ramp / np.pi * np.sin(np.pi * u / ramp))
 
     def shape(u: np.ndarray) -> np.ndarray:
+        """Raised-cosine rise 0 -> 1 of the deceleration over u in [0, ramp], s."""
         return 0.5 * (1.0 - np.cos(np.pi * u / ramp))
 
     tc = np.clip(tau, 0.0, stop_time)
@@ -125,14 +135,28 @@ def braking_profile(t: np.ndarray, t0: float, v0: float, stop_time: float,
 
 def steering_profile(t: np.ndarray, t0: float, amplitude: float,
                      period: float = STEER_PERIOD) -> np.ndarray:
-    """One full sine of steer angle (rad): amplitude * sin(2 pi (t - t0) / period) on [t0, t0+T]."""
+    """One full sine of steer angle, amplitude * sin(2 pi (t - t0) / period), on [t0, t0 + period].
+
+    Args:
+        t: time, s (any shape); t0: start, s; amplitude: rad; period: s.
+
+    Returns:
+        Front-wheel steer angle, rad (positive = to the left), of t's shape; 0 outside.
+    """
     tau = np.asarray(t, dtype=float) - t0
     inside = (tau >= 0) & (tau <= period)
     return np.where(inside, amplitude * np.sin(2.0 * np.pi * tau / period), 0.0)
 
 
 def steer_amplitude(params: TruckParams, speed: float, lat_acc: float = STEER_LAT_ACC) -> float:
-    """Steer amplitude (rad) whose kinematic lateral acceleration v^2 tan(d) / L is lat_acc."""
+    """Steer amplitude whose kinematic lateral acceleration v^2 tan(delta) / L is lat_acc.
+
+    Args:
+        speed: v, m/s; lat_acc: m/s^2.
+
+    Returns:
+        Amplitude delta, rad, capped at STEER_MAX.
+    """
     return min(math.atan(lat_acc * params.geometry.wheelbase / speed**2), STEER_MAX)
 
 
@@ -140,11 +164,20 @@ def build_scenario(name: str, params: TruckParams, dt: float, *, road_class: str
                    speed_kmh: float = 70.0, seed: int = 0, duration: float | None = None,
                    t_start: float = T_START, bump_length: float = BUMP_LENGTH,
                    steer_lat_acc: float = STEER_LAT_ACC) -> Excitation:
-    """Build load case `name` (one of SCENARIOS) on the grid t = k * dt.
+    """Build load case ``name`` (one of SCENARIOS) on the grid t = k * dt.
 
-    road_class and seed only matter for 'random-road'. speed_kmh is the constant speed (the
-    initial speed for 'braking'). duration: seconds after t_start (default DEFAULT_DURATION).
-    Raises ValueError with the valid choices on a bad name, class, speed, dt or duration.
+    Args:
+        params: the truck (wheel positions, wheelbase, front track width).
+        dt: grid step, s, in (0, 0.01].
+        road_class, seed: ISO 8608 class and random seed; only for 'random-road'.
+        speed_kmh: constant speed, km/h, in (0, MAX_SPEED_KMH] (initial speed for 'braking').
+        duration: s after t_start (default DEFAULT_DURATION[name]).
+        t_start: settling time before any input, s.
+        bump_length: bump length along the road, m (the bump cases).
+        steer_lat_acc: kinematic peak lateral acceleration of the lane change, m/s^2.
+
+    Raises:
+        ValueError: with the valid choices, on a bad name, class, speed, dt or duration.
     """
     _check(name, params, dt, road_class, speed_kmh, duration)
     v0 = speed_kmh / 3.6
@@ -169,6 +202,7 @@ def build_scenario(name: str, params: TruckParams, dt: float, *, road_class: str
                                 track_width=track, seed=seed, n_max=N_MAX)
 
             def height_slope(x: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+                """Faded-in road height (m) and slope (m/m) of track side at x (m)."""
                 w, dw = fade_in(x, FADE_LENGTH)
                 z, dz = prof.height(x, side), prof.slope(x, side)
                 return w * z, w * dz + dw * z
@@ -177,6 +211,7 @@ def build_scenario(name: str, params: TruckParams, dt: float, *, road_class: str
             sides = (0,) if name == "bump-single" else (0, 1)
 
             def height_slope(x: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+                """Bump height (m) and slope (m/m) of track side at x (m); 0 off the bump."""
                 if side not in sides:
                     return np.zeros_like(x), np.zeros_like(x)
                 return bump_profile(x, start=start, length=bump_length, height=BUMP_HEIGHT)

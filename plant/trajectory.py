@@ -34,5 +34,5 @@ class Trajectory:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     def window(self) -> np.ndarray:
-        """Boolean mask of the samples used for metrics (t >= t_start)."""
+        """(N,) boolean mask of the samples used for metrics (t >= t_start)."""
         return self.t >= self.t_start

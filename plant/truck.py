@@ -195,7 +195,7 @@ class TruckPlant:
 
     # -- commands and measurement ---------------------------------------------------------
     def set_command(self, command: np.ndarray | None) -> None:
-        """Hold a (4,) force demand, N; None or non-finite entries select the fail-safe law."""
+        """Hold command, a (4,) force demand in N (FL FR RL RR); None or non-finite: fail-safe."""
         if command is None:
             cmd = np.full(4, np.nan)
         else:
@@ -211,16 +211,16 @@ class TruckPlant:
 
     def measure(self, s: np.ndarray, t: float = 0.0, speed: float = 0.0,
                 seq: int = 0) -> Measurement:
-        """The 22-state measurement of plant/state.py at plant state s."""
+        """Measurement seq (plant/state.py 22-state) at plant state s (46,), t in s, speed m/s."""
         return Measurement(t=float(t), x=self.measure_rows @ s, speed=float(speed), seq=seq)
 
     def initial_state(self) -> np.ndarray:
-        """Static equilibrium, at rest, no lateral motion, dampers at zero demand."""
+        """(46,) static equilibrium: at rest, no lateral motion, dampers at zero demand."""
         return np.zeros(N_PLANT_STATES)
 
     # -- excitation -------------------------------------------------------------------------
     def excitation_rows(self, exc: Excitation) -> np.ndarray:
-        """(N, N_ROW) rows the derivative reads (see ROW_* and N_ROW)."""
+        """(N, N_ROW) rows the derivative reads, one per sample of exc (see ROW_* and N_ROW)."""
         g = self.geo
         n = exc.t.shape[0]
         return np.column_stack([self._tire_f0 + g.tire_k * exc.road, g.tire_c * exc.road_rate,
@@ -230,11 +230,17 @@ class TruckPlant:
     # -- dynamics ---------------------------------------------------------------------------
     def forces(self, s: np.ndarray, e: np.ndarray, cmd: np.ndarray, lateral: bool = True,
                braking: bool = True) -> dict[str, np.ndarray]:
-        """Every force of the model at states s (..., 46) and excitation rows e (..., N_ROW).
+        """Every force of the model, and the state derivative.
 
-        Returns tyre forces ft (..., 10), bump-stop forces fb and damper forces u (..., 4),
-        lateral axle forces fy (..., 5) and wheel forces fy_wheel (..., 10), yaw-plane
-        accelerations acc (..., 4: a1, dr1, a2, dr2), and the state derivative ds (..., 46).
+        Args:
+            s: (..., 46) states; e: (..., N_ROW) excitation rows; cmd: (..., 4) held demand, N.
+            lateral, braking: evaluate the yaw plane / the braking forces (else zero).
+
+        Returns:
+            Dict, forces in N: tyre ft (..., 10), bump-stop fb and damper u (..., 4), lateral
+            axle fy (..., 5) and wheel fy_wheel (..., 10); yaw-plane accelerations acc (..., 4:
+            a1 m/s^2, dr1/dt rad/s^2, a2, dr2/dt); state derivative ds (..., 46); damper
+            deflection y (..., 4) m and velocity v (..., 4) m/s.
         """
         q = np.ascontiguousarray(s[..., :NQ])
         r = q @ self._ET_plain
@@ -281,7 +287,7 @@ class TruckPlant:
                 "y": y, "v": v}
 
     def bump_force(self, y: np.ndarray) -> np.ndarray:
-        """Bump-stop (compression) and rebound-stop force at the damper points, N (+ = apart)."""
+        """Bump-stop and rebound-stop force (..., 4), N (+ = apart), at deflection y (..., 4) m."""
         lo = np.maximum(self._lo - y, 0.0)
         hi = np.maximum(y - self._hi, 0.0)
         return self._bump_gain * (lo * lo - hi * hi)
@@ -313,6 +319,7 @@ class TruckPlant:
         absolute, clip = np.abs, np.clip
 
         def f(s: np.ndarray, e: np.ndarray) -> np.ndarray:
+            """ds/dt (46,) at state s (46,) and excitation row e (N_ROW,)."""
             q = s[:NQ]
             r = q @ ET
             r += e[:28]
@@ -443,26 +450,29 @@ class TruckPlant:
     def simulate(self, exc: Excitation, hook: Hook | None = None,
                  state0: np.ndarray | None = None, affine: bool = True,
                  sub: int = 2) -> RawRun:
-        """Integrate over the excitation's grid with RK4 at step 2 * exc.dt.
+        """Integrate over the excitation's grid with RK4 at step sub * exc.dt.
 
         The excitation sample between two integration points is RK4's midpoint input; the
         state at those in-between samples is RK4's third-order dense output from the step's
-        own stages (so a command change at t_k does not leak into [t_k-2, t_k)). ``hook(k, s)``
-        runs at every integration point k = 0, 2, 4, ... with the state at t_k; it may call
-        set_command(), and that command is held over [t_k, t_k+2). If it returns true, the run
-        ends at sample k: the RawRun holds samples 0..k (``Excitation.head(k + 1)`` is its
-        grid).
+        own stages (so a command change at t_k does not leak into [t_k-2, t_k)).
 
-        affine: with passive dampers, no hook, no steering and no braking, the model is affine
-        while every tyre is in contact (force above 1 % of static, damping part uncapped) and
-        no stop is within 1 % of engaging. A step whose start, midpoint and end states all
-        satisfy that is taken as the RK4 step of the affine model in closed form (one matrix
-        product: the same numbers RK4 computes stage by stage, to rounding); any other step
-        is a full nonlinear RK4 step. ``affine=False`` forces the stage-by-stage path.
+        Args:
+            hook: hook(k, s) runs at every integration point k = 0, 2, 4, ... with the state s
+                (46,) at t_k; a command it sets (set_command) is held over [t_k, t_k+2); a
+                true return ends the run at sample k.
+            state0: (46,) initial state (default initial_state()).
+            affine: with passive dampers, no hook, no steering and no braking, a step whose
+                start, midpoint and end states keep every tyre in contact (force above 1 % of
+                static, damping part uncapped), every stop more than 1 % from engaging and
+                every damper below 99 % of its blow-off knee is the RK4 step of the affine
+                model in closed form (one matrix product: the same numbers to rounding); any
+                other step is a full nonlinear one. False forces the stage-by-stage path.
+            sub: samples per RK4 step: 2, or 1 (step exc.dt, midpoint input averaged from the
+                two samples, hook at every sample: for an odd control period in samples).
 
-        sub: samples per RK4 step. 2 (default) as above; 1 integrates with step exc.dt, the
-        midpoint input averaged from the two samples, and calls the hook at every sample (for
-        grids on which the control period is an odd number of samples).
+        Returns:
+            The run on exc's grid; if the hook ended it at k, samples 0..k only
+            (``Excitation.head(k + 1)`` is then its grid).
         """
         if sub not in (1, 2):
             raise ValueError(f"sub must be 1 or 2 samples per RK4 step, got {sub!r}")
@@ -478,7 +488,7 @@ class TruckPlant:
         s, f, lateral, braking = self._start(exc, state0)
         S = np.empty((n, N_PLANT_STATES))
         # commands held per sample, written as they change (one slice per change, in the
-        # step's own time): building them from a list of changes at the end cost ~3 ms per
+        # step's own time): built from a list of changes at the end they would cost ~3 ms per
         # 30 s of 5 ms commands, a burst at every segment switch of a real-time plant node
         held = _HeldCommands(np.empty((n, 4)), 0, self._cmd.copy())
         last = n - 1
@@ -590,9 +600,10 @@ class TruckPlant:
 
     # -- outputs ------------------------------------------------------------------------------
     def energy(self, s: np.ndarray) -> np.ndarray:
-        """Mechanical energy (kinetic + springs + tyres + bump stops + gravity), J, flat road.
+        """Mechanical energy (kinetic + springs + tyres + bump stops + gravity), flat road.
 
-        Zero at static equilibrium; the yaw-plane motion is not included. s: (..., 46).
+        Returns:
+            (...) J at states s (..., 46); zero at static equilibrium, yaw plane not included.
         """
         g = self.geo
         q, dq = s[..., :ND], s[..., ND:NQ]
@@ -611,11 +622,14 @@ class TruckPlant:
         return ke + v_grav + v_el + v_tire + v_bump
 
     def outputs(self, S: np.ndarray, rows: np.ndarray, commands: np.ndarray) -> dict:
-        """Output signals for states S (n, 46), excitation rows (n, N_ROW), commands (n, 4).
+        """Output signals for states S (n, 46), excitation rows (n, N_ROW), commands (n, 4) N.
 
-        cab_acc: b-pillar acceleration, cab frame, gravity removed (relative accelerations from
-        the Jacobian, vehicle a_x, the tractor's lateral acceleration at the point, centripetal
-        terms of cab roll/pitch rate and tractor yaw rate; rotated by the cab's roll and pitch).
+        Returns:
+            Dict: cab_acc (n, 3) m/s^2, b-pillar acceleration, cab frame x y z, gravity removed
+            (relative accelerations from the Jacobian, vehicle a_x, the tractor's lateral
+            acceleration at the point, centripetal terms of cab roll/pitch rate and tractor yaw
+            rate; rotated by the cab's roll and pitch); ft (n, 10), fb, u, demand (n, 4) N;
+            y (n, 4) m; v (n, 4) m/s; a_lat (n,) m/s^2 (tractor CoG); fy_wheel (n, 10) N.
         """
         g = self.geo
         out = self.forces(S, rows, commands)
@@ -641,7 +655,7 @@ class TruckPlant:
 
     def trajectory(self, exc: Excitation, raw: RawRun, *, controller: str = "",
                    extra: dict[str, np.ndarray] | None = None, chunk: int = 512) -> Trajectory:
-        """Every Trajectory field from a run (vectorised, in chunks that stay in cache)."""
+        """Every Trajectory field from run raw on exc (vectorised, in chunks that stay in cache)."""
         g, p = self.geo, self.params
         S, rows = raw.states, raw.rows
         n = S.shape[0]
@@ -681,5 +695,5 @@ class TruckPlant:
             t_start=exc.t_start, scenario=exc.name, controller=controller, extra=ex)
 
     def run(self, exc: Excitation, controller: str = "") -> Trajectory:
-        """Open-loop run (passive dampers, or the semi-active fail-safe law / held command)."""
+        """Open-loop run of exc named controller (passive, or the fail-safe law / held command)."""
         return self.trajectory(exc, self.simulate(exc), controller=controller)

@@ -77,13 +77,21 @@ class Body:
     unit: int  # 0 = tractor, 1 = semitrailer (for the yaw-plane accelerations)
 
     def point(self, xb: float, y: float, h: float) -> np.ndarray:
-        """(3, ND) Jacobian rows (dx, dy, dz) of a body point."""
+        """Jacobian rows (dx, dy, dz) of a body point over q.
+
+        Args:
+            xb: m behind the front axle; y: m, left; h: m above ground.
+
+        Returns:
+            (3, ND): the point's displacement (m) per unit of each coordinate.
+        """
         jz = self.rz - (self.X - xb) * self.th_z + y * self.ph_z
         jx = self.rx + (h - self.hx) * self.th_x
         jy = self.ry - (h - self.hy) * self.ph_y
         return np.stack([jx, jy, jz])
 
     def cog(self) -> np.ndarray:
+        """(3, ND) Jacobian rows (dx, dy, dz) of the body's CoG (point at x_cg, 0, h_cg)."""
         return self.point(self.x_cg, 0.0, self.h_cg)
 
 
@@ -372,7 +380,11 @@ def _measure_rows(p: TruckParams, damper_d: np.ndarray) -> np.ndarray:
 
 
 def build_geometry(p: TruckParams) -> TruckGeometry:
-    """Assemble bodies, mass matrix, elements and static preloads from the parameters."""
+    """Assemble bodies, mass matrix, elements and static preloads from the parameters p.
+
+    Raises:
+        ValueError: a roll stiffness below its springs' own, or no static equilibrium.
+    """
     cab, sh = p.cab, p.suspension
     chassis_f, chassis_r, axles, cab_b = _tractor_bodies(p)
     trailer, t_axles, x_taxles = _trailer_bodies(p, chassis_f)

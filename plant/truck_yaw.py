@@ -93,9 +93,15 @@ class YawModel:
     @classmethod
     def build(cls, p: TruckParams, geo: TruckGeometry,
               peak_load_ratio: float | str | None = FROM_PARAMS) -> YawModel:
-        """Matrices from the parameters; peak_load_ratio = p_Ky2 ("params": the parameter
-        file's tires.cornering_peak_load_ratio; None: load-independent cornering stiffness per
-        wheel, C = half the axle's parameter value, for comparison)."""
+        """The yaw-plane matrices of truck p.
+
+        Args:
+            geo: p's TruckGeometry (unit masses and CoG positions, static tyre loads).
+            peak_load_ratio: p_Ky2 of the degressive cornering stiffness; "params": the
+                parameter file's tires.cornering_peak_load_ratio; None: load-independent
+                cornering stiffness per wheel, C = half the axle's parameter value, for
+                comparison.
+        """
         if peak_load_ratio == FROM_PARAMS:
             peak_load_ratio = p.tires.cornering_peak_load_ratio
         if isinstance(peak_load_ratio, str):
@@ -152,7 +158,16 @@ class YawModel:
 
     def slip_angles(self, w: np.ndarray, u: np.ndarray | float,
                     delta: np.ndarray | float) -> np.ndarray:
-        """(..., 5) slip angles, rad, from states w (..., 4), speed u (m/s), steer delta (rad)."""
+        """Slip angles of the five axles.
+
+        Args:
+            w: (..., 4) states (v1 m/s, r1 rad/s, r2 rad/s, gamma rad).
+            u: speed, m/s (U_MIN used below U_MIN).
+            delta: front-wheel steer angle, rad.
+
+        Returns:
+            (..., 5) rad: front, drive, trailer 1..3.
+        """
         speed = np.maximum(np.asarray(u, dtype=float), U_MIN)
         w = np.asarray(w, dtype=float)
         lateral = np.ascontiguousarray(w[..., :3]) @ self.slip_v.T
@@ -160,8 +175,14 @@ class YawModel:
                 + np.asarray(delta, dtype=float)[..., None] * self.slip_delta)
 
     def wheel_cornering(self, fz: np.ndarray) -> np.ndarray:
-        """(..., 10) cornering stiffness per wheel, N/rad, at vertical wheel loads fz (..., 10), N
-        (degressive law of the module docstring; zero for a lifted wheel)."""
+        """Cornering stiffness per wheel (the degressive law of the module docstring).
+
+        Args:
+            fz: (..., 10) vertical wheel loads, N.
+
+        Returns:
+            (..., 10) N/rad (degressive law: zero for a lifted wheel).
+        """
         fz = np.asarray(fz, dtype=float)
         if self.c_const is not None:
             return np.broadcast_to(self.c_const, fz.shape).copy()
@@ -169,21 +190,37 @@ class YawModel:
         return self.c_gain * fz / (1.0 + x * x)
 
     def wheel_forces(self, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
-        """(..., 10) lateral wheel forces, N, from axle slip angles alpha (..., 5), rad, and
-        vertical wheel loads fz (..., 10), N: C(Fz) alpha at small slip, saturating at mu Fz."""
+        """Lateral wheel forces: C(Fz) alpha at small slip, saturating at mu Fz.
+
+        Args:
+            alpha: (..., 5) axle slip angles, rad.
+            fz: (..., 10) vertical wheel loads, N.
+
+        Returns:
+            (..., 10) N, left then right wheel of each axle.
+        """
         alpha_w = np.asarray(alpha, dtype=float)[..., WHEEL_AXLE]
         cap = np.maximum(self.mu * np.asarray(fz, dtype=float), 1.0)
         return cap * np.tanh(self.wheel_cornering(fz) * alpha_w / cap)
 
     def axle_forces(self, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
-        """(..., 5) lateral axle forces, N: the sum of the two wheel_forces of each axle."""
+        """(..., 5) lateral axle forces, N: each axle's two wheel_forces(alpha, fz) summed."""
         return self.wheel_forces(alpha, fz) @ self.wheel_to_axle
 
     def steady_state(self, u: float, delta: float) -> np.ndarray:
-        """Linear steady state (v1, r1, r2, gamma) for constant u and steer: small slip, every
-        axle at its static-load cornering stiffness (no load transfer)."""
+        """Linear steady state for constant speed and steer: small slip, no load transfer.
+
+        Every axle is at its static-load cornering stiffness.
+
+        Args:
+            u: speed, m/s; delta: front-wheel steer angle, rad.
+
+        Returns:
+            (4,) state (v1 m/s, r1 rad/s, r2 = r1, gamma rad).
+        """
         # Unknowns (v1, r1, gamma) with r2 = r1: accelerations zero, p = u r1.
         def residual(x: np.ndarray) -> np.ndarray:
+            """(3,) d/dt (v1, r1, r2) at unknowns x = (v1, r1, gamma), r2 = r1."""
             w = np.array([x[0], x[1], x[1], x[2]])
             F = self.cornering * self.slip_angles(w, u, delta)
             z = np.concatenate([F, [u * x[1], u * x[1]]])

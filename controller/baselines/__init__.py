@@ -25,7 +25,11 @@ BASELINES: dict[str, tuple[str, str]] = {  # registry name -> (module, factory)
 
 def actuator(name: str) -> str:
     """The actuator baseline ``name`` is designed for, without building it: its module's
-    ACTUATOR ('semi-active' when the module has none; controller/base.py)."""
+    ACTUATOR ('semi-active' when the module has none; controller/base.py).
+
+    Raises:
+        ValueError: name is not a baseline.
+    """
     from controller.base import SEMI_ACTIVE
 
     try:
@@ -37,7 +41,15 @@ def actuator(name: str) -> str:
 
 
 def make(name: str, params: Any, design: Any = None) -> Any:
-    """Build baseline ``name`` for truck ``params`` (design: TruckParams, option dict or None)."""
+    """Build baseline ``name`` for truck ``params``.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, the baseline's
+            option dict, or None.
+
+    Raises:
+        ValueError: name is not a baseline.
+    """
     try:
         module, factory = BASELINES[name]
     except KeyError:

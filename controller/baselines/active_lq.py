@@ -30,12 +30,24 @@ class ActiveLqController(ClippedLqController):
     actuator = ACTUATOR
 
     def limit(self, v: np.ndarray, u_des: np.ndarray) -> np.ndarray:
-        """The LQ demand as it is, N (the active actuator has no passivity region)."""
+        """The command for demand u_des: the demand as it is (no passivity region).
+
+        Args:
+            v: (4,) damper velocity, m/s (unused).
+            u_des: (4,) demand, N.
+
+        Returns:
+            (4,) N, a copy of u_des.
+        """
         return np.array(u_des, dtype=float)
 
 
 def make_active_lq(params: TruckParams, design: object = None) -> ActiveLqController:
-    """Registry factory; design_params: a TruckParams or {'rho', 'cab_z_acc', 'damper_lag'}
-    (clipped-lq's options and tuned defaults)."""
+    """Registry factory of the active LQ.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, or options
+            {'rho', 'cab_z_acc', 'damper_lag'} (clipped-lq's options and tuned defaults).
+    """
     return ActiveLqController(params, design if isinstance(design, TruckParams) else None,
                               **lq_options(design))

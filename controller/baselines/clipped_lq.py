@@ -51,8 +51,16 @@ TAU_C = 0.005  # s, Appendix B
 
 def design_system(model: DesignModel, lag_tau: float | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous (A, B, C, D) the LQ designs on: the normalised semi-active system, optionally
-    augmented with the damper lag state w (22 + 4 states; then y = C x + D w, D_aug = 0)."""
+    """Continuous (A, B, C, D) the LQ designs on: the normalised semi-active system (Eq. 2.12).
+
+    Args:
+        model: the design model (c_b = 0 is used).
+        lag_tau: damper lag time constant, s: the system is augmented with the lagged demand
+            w (22 + 4 states; then y = C x + D w and D_aug = 0); None: no lag state.
+
+    Returns:
+        (A, B, C, D): states SI (w normalised), inputs u/u_max, outputs y/y_max.
+    """
     sys = model.normalised(cb=0.0)
     if lag_tau is None:
         return sys.A, sys.B, sys.C, sys.D
@@ -66,7 +74,14 @@ def design_system(model: DesignModel, lag_tau: float | None = None
 
 
 def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation (augmented matrix exponential)."""
+    """Zero-order-hold discretisation (augmented matrix exponential).
+
+    Args:
+        A: (n, n); B: (n, m); dt: sample time, s.
+
+    Returns:
+        (Ad (n, n), Bd (n, m)).
+    """
     n, m = B.shape
     aug = np.zeros((n + m, n + m))
     aug[:n, :n], aug[:n, n:] = A, B
@@ -76,8 +91,18 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
 
 def lq_gain(model: DesignModel, weights: Weights, ts: float = TS, rho: float = 1.0,
             lag_tau: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(K, Ad, Bd): discrete LQ gain (4 x n, normalised input per SI state [, normalised lag
-    state]) and the ZOH design system."""
+    """Discrete LQ gain with cross term on the ZOH design system (module docstring).
+
+    Args:
+        weights: Table B.1 output and input weights (squared in the cost, Eq. 3.7).
+        ts: sample time, s.
+        rho: input-weight scale (1: the thesis's Q_u).
+        lag_tau: damper lag time constant, s, or None (design_system).
+
+    Returns:
+        (K, Ad, Bd): K (4, n), normalised input per SI state (and per normalised lag state);
+        Ad (n, n), Bd (n, 4); n = 22, or 26 with the lag.
+    """
     if not (np.isfinite(rho) and rho > 0):
         raise ValueError(f"clipped-lq: rho must be positive, got {rho!r}")
     A, B, C, D = design_system(model, lag_tau)
@@ -115,6 +140,7 @@ class ClippedLqController(BaselineBase):
         self._w_act = np.zeros(4)  # normalised lagged demand when the previous command started
 
     def reset(self) -> None:
+        """Forget the previous command and the lagged demand."""
         super().reset()
         self._w_act = np.zeros(4)
 
@@ -123,6 +149,15 @@ class ClippedLqController(BaselineBase):
         return self.Ad - self.Bd @ self.K
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
+        """LQ demand -K x0, x0 the state predicted tau_c ahead with the previous command.
+
+        Args:
+            meas: the measurement x comes from (unused).
+            x: (22,) measured state, SI.
+
+        Returns:
+            (4,) N, FL FR RL RR, before saturation.
+        """
         u_prev = self._u_prev / self.u_max
         if self.lag_tau is None:
             z0 = self.A_tau @ x + self.B_tau @ u_prev
@@ -135,14 +170,26 @@ class ClippedLqController(BaselineBase):
 
 
 def lq_options(design: object = None) -> dict:
-    """ClippedLqController keywords from a registry design_params: {'rho', 'cab_z_acc',
-    'damper_lag'} (missing: the tuned defaults), or a TruckParams / None (all defaults)."""
+    """ClippedLqController keywords from a registry design_params.
+
+    Args:
+        design: options {'rho', 'cab_z_acc', 'damper_lag'} (missing: the tuned defaults), or
+            a TruckParams / None (all defaults).
+
+    Returns:
+        Keywords rho, weights and damper_lag.
+    """
     opts = options_from(design)
     weights = replace(Weights(), cab_z_acc=float(opts.get("cab_z_acc", CLIPPED_LQ_Q_ZACC)))
     return {"rho": opts.get("rho"), "weights": weights, "damper_lag": opts.get("damper_lag")}
 
 
 def make_clipped_lq(params: TruckParams, design: object = None) -> ClippedLqController:
-    """Registry factory; design_params: a TruckParams or {'rho', 'cab_z_acc', 'damper_lag'}."""
+    """Registry factory of the clipped LQ.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, or options
+            {'rho', 'cab_z_acc', 'damper_lag'} (lq_options).
+    """
     return ClippedLqController(params, design if isinstance(design, TruckParams) else None,
                                **lq_options(design))

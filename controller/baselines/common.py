@@ -64,6 +64,7 @@ class CornerKinematics:
 
     @classmethod
     def from_model(cls, model: DesignModel) -> CornerKinematics:
+        """The maps of ``model``: its T (Eq. 2.10) and semi-active relative system (c_b = 0)."""
         T = model.transformation()
         Td = T[:N_DOF, :N_DOF]
         Td_inv = np.linalg.inv(Td)
@@ -79,11 +80,26 @@ class CornerKinematics:
         return cls(sprung=S, unsprung=U, A=sys.A, B=sys.B)
 
     def velocities(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(v_sprung, v_unsprung), each (4,) m/s, positive up."""
+        """Absolute vertical corner velocities.
+
+        Args:
+            x: (22,) measured state, SI.
+
+        Returns:
+            (v_sprung, v_unsprung), each (4,) m/s, FL FR RL RR, positive up.
+        """
         return self.sprung @ x, self.unsprung @ x
 
     def sprung_acceleration(self, x: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """(4,) predicted chassis-corner vertical acceleration (m/s^2) from x' = A x + B u_prev."""
+        """Predicted chassis-corner vertical acceleration from x' = A x + B u_prev.
+
+        Args:
+            x: (22,) measured state, SI.
+            u_prev: (4,) damper force, N.
+
+        Returns:
+            (4,) m/s^2, FL FR RL RR, positive up.
+        """
         xdot = self.A @ x + self.B @ u_prev
         return self.sprung @ xdot
 
@@ -103,13 +119,32 @@ class BaselineBase:
         self._u_prev = np.zeros(N_DAMPERS)
 
     def reset(self) -> None:
+        """Forget the previous command."""
         self._u_prev = np.zeros(N_DAMPERS)
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """The unsaturated force demand (4,) N; subclasses implement the control law."""
+        """The unsaturated force demand; subclasses implement the control law.
+
+        Args:
+            meas: the measurement x comes from.
+            x: (22,) measured state, SI, all finite.
+
+        Returns:
+            (4,) N, FL FR RL RR (a non-finite entry becomes the passive demand -b_pass v).
+        """
         raise NotImplementedError
 
     def command(self, meas: Measurement) -> np.ndarray:
+        """The damper command for one measurement: the law's demand, limited (limit()).
+
+        A non-finite state emulates the passive damper on the finite velocities (0 N elsewhere).
+
+        Args:
+            meas: the measurement; meas.x must be (22,).
+
+        Returns:
+            (4,) N, FL FR RL RR (positive = expanding); kept as the previous command.
+        """
         x = np.asarray(meas.x, dtype=float)
         if x.shape != (N_STATES,):
             raise ValueError(f"{self.name}: measurement x has shape {x.shape}, "
@@ -127,13 +162,28 @@ class BaselineBase:
         return u
 
     def limit(self, v: np.ndarray, u_des: np.ndarray) -> np.ndarray:
-        """The command sent for demand u_des (N) at damper velocity v (m/s): saturated onto the
-        passivity region (Alg. 1), as the semi-active damper would."""
+        """The command sent for a demand: saturated onto the passivity region (Alg. 1).
+
+        Args:
+            v: (4,) damper velocity, m/s.
+            u_des: (4,) demand, N.
+
+        Returns:
+            (4,) N, as the semi-active damper would apply the demand.
+        """
         return self.region.saturate(v, u_des)
 
 
 def per_damper(value: float | np.ndarray, what: str) -> np.ndarray:
-    """Broadcast a gain to (4,) and check it is finite and non-negative."""
+    """Broadcast a gain to (4,) and check it is finite and non-negative.
+
+    Args:
+        value: scalar or (4,) FL FR RL RR, N*s/m.
+        what: its name in the error message.
+
+    Returns:
+        (4,) N*s/m, a copy.
+    """
     arr = np.broadcast_to(np.asarray(value, dtype=float), (N_DAMPERS,)).copy()
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ValueError(f"{what} must be finite and >= 0 (4 values FL, FR, RL, RR), got {arr}")

@@ -27,7 +27,16 @@ GROUNDHOOK_CP_RATIO = 1.5
 
 
 def groundhook_demand(v_u: np.ndarray, v_rel: np.ndarray, c_gnd: np.ndarray) -> np.ndarray:
-    """Clipped groundhook force demand (N): +c_gnd v_u where v_u v_rel < 0, else 0."""
+    """Clipped groundhook force demand: +c_gnd v_u where v_u v_rel < 0, else 0.
+
+    Args:
+        v_u: (4,) absolute vertical axle-point velocity, m/s.
+        v_rel: (4,) damper velocity, m/s.
+        c_gnd: (4,) groundhook coefficient, N*s/m.
+
+    Returns:
+        (4,) N.
+    """
     v_u, v_rel = np.asarray(v_u, dtype=float), np.asarray(v_rel, dtype=float)
     return np.where(v_u * v_rel < 0, np.asarray(c_gnd) * v_u, 0.0)
 
@@ -46,13 +55,27 @@ class GroundhookController(BaselineBase):
         self.c_p = per_damper(GROUNDHOOK_CP_RATIO * self.b_pass if c_p is None else c_p, "c_p")
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
+        """Groundhook plus parallel passive demand.
+
+        Args:
+            meas: the measurement x comes from (unused).
+            x: (22,) measured state, SI.
+
+        Returns:
+            (4,) N, FL FR RL RR, before saturation.
+        """
         _, v_u = self.kin.velocities(x)
         v_rel = x[DEFL_RATE]
         return groundhook_demand(v_u, v_rel, self.c_gnd) + parallel_passive(v_rel, self.c_p)
 
 
 def make_groundhook(params: TruckParams, design: object = None) -> GroundhookController:
-    """Registry factory; design_params may be a TruckParams or {'c_gnd', 'c_p': N*s/m}."""
+    """Registry factory of groundhook.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, or options
+            {'c_gnd', 'c_p'} in N*s/m (missing: the tuned defaults).
+    """
     opts = options_from(design)
     return GroundhookController(params, design if isinstance(design, TruckParams) else None,
                                 c_gnd=opts.get("c_gnd"), c_p=opts.get("c_p"))

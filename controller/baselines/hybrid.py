@@ -29,7 +29,17 @@ HYBRID_CP_RATIO = 0.0
 
 def hybrid_demand(v_s: np.ndarray, v_u: np.ndarray, v_rel: np.ndarray, gain: np.ndarray,
                   alpha: float) -> np.ndarray:
-    """Hybrid force demand (N): alpha * skyhook(G) + (1 - alpha) * groundhook(G)."""
+    """Hybrid force demand: alpha * skyhook(G) + (1 - alpha) * groundhook(G).
+
+    Args:
+        v_s, v_u: (4,) absolute vertical chassis- and axle-point velocities, m/s.
+        v_rel: (4,) damper velocity, m/s.
+        gain: (4,) G, N*s/m.
+        alpha: blend in [0, 1] (1: pure skyhook).
+
+    Returns:
+        (4,) N.
+    """
     return alpha * skyhook_demand(v_s, v_rel, gain) + (1.0 - alpha) * groundhook_demand(
         v_u, v_rel, gain)
 
@@ -50,6 +60,15 @@ class HybridController(BaselineBase):
             raise ValueError(f"hybrid: alpha must be in [0, 1], got {self.alpha}")
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
+        """Hybrid plus parallel passive demand.
+
+        Args:
+            meas: the measurement x comes from (unused).
+            x: (22,) measured state, SI.
+
+        Returns:
+            (4,) N, FL FR RL RR, before saturation.
+        """
         v_s, v_u = self.kin.velocities(x)
         v_rel = x[DEFL_RATE]
         return hybrid_demand(v_s, v_u, v_rel, self.gain, self.alpha) + parallel_passive(
@@ -57,7 +76,12 @@ class HybridController(BaselineBase):
 
 
 def make_hybrid(params: TruckParams, design: object = None) -> HybridController:
-    """Registry factory; design_params: a TruckParams or {'gain', 'c_p': N*s/m, 'alpha': -}."""
+    """Registry factory of the hybrid.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, or options
+            {'gain', 'c_p'} in N*s/m and 'alpha' (missing: the tuned defaults).
+    """
     opts = options_from(design)
     return HybridController(params, design if isinstance(design, TruckParams) else None,
                             gain=opts.get("gain"), alpha=opts.get("alpha"), c_p=opts.get("c_p"))

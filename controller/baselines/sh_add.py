@@ -39,7 +39,16 @@ ACC_SOURCES = ("model", "model-lag", "difference")
 
 def sh_add_high(v_s: np.ndarray, a_s: np.ndarray, v_rel: np.ndarray,
                 alpha: float) -> np.ndarray:
-    """Boolean (4,): True where the mixed SH-ADD law selects the high damping."""
+    """Where the mixed SH-ADD law selects the high damping (module docstring).
+
+    Args:
+        v_s: (4,) chassis-corner velocity, m/s; a_s: (4,) its acceleration, m/s^2.
+        v_rel: (4,) damper velocity, m/s.
+        alpha: crossover, rad/s.
+
+    Returns:
+        (4,) bool.
+    """
     low_freq = a_s**2 - alpha**2 * v_s**2 <= 0
     return np.where(low_freq, v_s * v_rel > 0, a_s * v_rel > 0)
 
@@ -74,13 +83,23 @@ class ShAddController(BaselineBase):
         self._w_act = np.zeros(4)  # N, lagged demand when the previous command started to act
 
     def reset(self) -> None:
+        """Forget the previous command, corner velocity and lagged demand."""
         super().reset()
         self._v_s_prev = None
         self._w_act = np.zeros(4)
 
     def applied_force(self, v_rel: np.ndarray) -> np.ndarray:
-        """(4,) estimate of the force the damper applies now (N): the first-order lag of the
-        commands as they act (tau_c after sampling), saturated at the measured velocity."""
+        """Estimate of the force the damper applies now; advances the lag by one period.
+
+        The first-order lag of the commands as they act (tau_c after sampling), saturated at
+        the measured velocity.
+
+        Args:
+            v_rel: (4,) damper velocity, m/s.
+
+        Returns:
+            (4,) N.
+        """
         a = np.exp(-(self.dt_ctrl - self.tau_c) / self.lag_tau)
         w_now = a * self._w_act + (1 - a) * self._u_prev
         b = np.exp(-self.tau_c / self.lag_tau)
@@ -88,7 +107,15 @@ class ShAddController(BaselineBase):
         return self.region.saturate(v_rel, w_now)
 
     def sprung_acceleration(self, x: np.ndarray, v_s: np.ndarray) -> np.ndarray:
-        """(4,) chassis-corner acceleration estimate, m/s^2 (module docstring)."""
+        """Chassis-corner acceleration estimate from acc_source (module docstring).
+
+        Args:
+            x: (22,) measured state, SI.
+            v_s: (4,) chassis-corner velocity, m/s (for "difference").
+
+        Returns:
+            (4,) m/s^2, positive up.
+        """
         if self.acc_source == "model":
             return self.kin.sprung_acceleration(x, self._u_prev)
         if self.acc_source == "model-lag":
@@ -98,6 +125,15 @@ class ShAddController(BaselineBase):
         return a
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
+        """Mixed SH-ADD demand -c_i v_rel (c_high or c_low per corner).
+
+        Args:
+            meas: the measurement x comes from (unused).
+            x: (22,) measured state, SI.
+
+        Returns:
+            (4,) N, FL FR RL RR, before saturation.
+        """
         v_s, _ = self.kin.velocities(x)
         a_s = self.sprung_acceleration(x, v_s)
         v_rel = x[DEFL_RATE]
@@ -106,7 +142,12 @@ class ShAddController(BaselineBase):
 
 
 def make_sh_add(params: TruckParams, design: object = None) -> ShAddController:
-    """Registry factory; design_params may be a TruckParams or {'alpha': rad/s, 'c_high': ...}."""
+    """Registry factory of the mixed SH-ADD.
+
+    Args:
+        design: the registry's design_params: a TruckParams to design from, or options
+            'alpha' (rad/s), 'c_high' (N*s/m), 'acc_source' (missing: the tuned defaults).
+    """
     opts = options_from(design)
     return ShAddController(params, design if isinstance(design, TruckParams) else None,
                            alpha=opts.get("alpha"), c_high=opts.get("c_high"),

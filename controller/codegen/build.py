@@ -26,9 +26,17 @@ _FUNC_DEF = re.compile(r"^(?:static\s+)?(?:const\s+)?\w+\s+\**(\w+)\([^;]*?\)\s*
 
 
 def call_graph(source: str) -> dict[str, tuple[str, ...]]:
-    """Static call graph {function: callees} of a C file whose function definitions start at
-    column 0 (the template's style). The template has no function pointers, so this graph is
-    complete; used for the worst-case stack and to prove there is no recursion."""
+    """Static call graph of a C file whose function definitions start at column 0.
+
+    That is the template's style; the template has no function pointers, so this graph is
+    complete. Used for the worst-case stack and to prove there is no recursion.
+
+    Args:
+        source: the C source text.
+
+    Returns:
+        {function: its callees defined in ``source``, sorted}.
+    """
     bodies: dict[str, str] = {}
     for m in _FUNC_DEF.finditer(source):
         start = m.end() - 1
@@ -62,6 +70,7 @@ class MemoryReport:
     est_rodata: int = 0
 
     def as_dict(self) -> dict:
+        """The report as a JSON-ready dict (estimator entries only with the estimator)."""
         d = {"stack_per_function": self.stack, "stack_kind": self.stack_kind,
              "worst_stack": self.worst_stack, "sections": self.sections,
              "ctx_size": self.ctx_size, "const_tables_rodata": self.rodata}
@@ -70,6 +79,7 @@ class MemoryReport:
         return d
 
     def format(self) -> str:
+        """The report as text, one figure (bytes) a line."""
         lines = ["memory (bytes):"]
         for name, n in self.worst_stack.items():
             lines.append(f"  worst-case stack from {name}(): {n}")
@@ -88,6 +98,7 @@ class MemoryReport:
 
 
 def compiler() -> str:
+    """Path of gcc (else cc) on PATH; BuildError without one."""
     cc = shutil.which("gcc") or shutil.which("cc")
     if cc is None:
         raise BuildError("no C compiler (gcc) on PATH")
@@ -101,14 +112,21 @@ def _run(cmd: list[str], cwd: Path) -> None:
 
 
 def sources(out_dir: str | Path) -> tuple[str, ...]:
-    """The C sources emitted into out_dir: the MPC's and, when emitted, the estimator's."""
+    """The C sources emitted into ``out_dir``: the MPC's and, when emitted, the estimator's.
+
+    Returns:
+        File names relative to out_dir, e.g. ('tsc.c', 'tsc_data.c').
+    """
     out = Path(out_dir)
     return tuple(s for s in (*SOURCES, *EST_SOURCES) if (out / s).exists())
 
 
 def build(out_dir: str | Path) -> Path:
-    """Compile objects and libtsc.so in out_dir (the MPC, with the estimator when it was
-    emitted there); returns the shared object's path."""
+    """Compile objects and libtsc.so in ``out_dir`` (with the estimator when emitted there).
+
+    Returns:
+        The path of libtsc.so (BuildError if the compiler fails).
+    """
     out = Path(out_dir)
     cc = compiler()
     srcs = sources(out)
@@ -120,9 +138,18 @@ def build(out_dir: str | Path) -> Path:
 
 
 def cross_compile(out_dir: str | Path, cc: str, flags: tuple[str, ...] = ()) -> Path:
-    """Compile the objects for a target with a cross compiler (e.g. arm-none-eabi-gcc and
-    -mcpu=cortex-r5 -mfpu=vfpv3-d16 -mfloat-abi=hard) into out_dir/target/; returns that dir.
-    memory_report(dir, size=<prefix>size) then gives the target's stack and section figures."""
+    """Compile the objects for a target with a cross compiler into out_dir/target/.
+
+    memory_report(dir, size=<prefix>size) then gives the target's stack and section figures.
+
+    Args:
+        out_dir: the emitted library's directory.
+        cc: the cross compiler, e.g. arm-none-eabi-gcc.
+        flags: target flags, e.g. -mcpu=cortex-r5 -mfpu=vfpv3-d16 -mfloat-abi=hard.
+
+    Returns:
+        The target directory.
+    """
     out = Path(out_dir)
     tgt = out / "target"
     tgt.mkdir(exist_ok=True)
@@ -137,8 +164,15 @@ def cross_compile(out_dir: str | Path, cc: str, flags: tuple[str, ...] = ()) -> 
 
 def worst_stack(fn: str, stack: dict[str, int], calls: dict[str, tuple[str, ...]],
                 seen: tuple[str, ...] = ()) -> int:
-    """Deepest stack (bytes) from fn: own frame + the deepest callee path. Functions without a
-    .su entry were inlined (their frame is inside the caller's). Raises on recursion."""
+    """Deepest stack (bytes) from ``fn``: own frame + the deepest callee path.
+
+    Functions without a .su entry were inlined (their frame is inside the caller's).
+
+    Args:
+        stack: bytes of each function's own frame (the .su files).
+        calls: the call graph (:func:`call_graph`).
+        seen: the callers on the path so far (ValueError on recursion).
+    """
     if fn in seen:
         raise ValueError(f"codegen: recursion {' -> '.join((*seen, fn))} in the call graph")
     own = stack.get(fn, 0)
@@ -147,8 +181,12 @@ def worst_stack(fn: str, stack: dict[str, int], calls: dict[str, tuple[str, ...]
 
 
 def memory_report(out_dir: str | Path, size: str | None = None) -> MemoryReport:
-    """Stack (.su), sections (``size -A``, or the given size tool) and sizeof(tsc_ctx) (when
-    libtsc.so was built in out_dir)."""
+    """Stack (.su), sections and sizeof(tsc_ctx) of the library built in ``out_dir``.
+
+    Args:
+        out_dir: the build directory (sizeof read only when libtsc.so is there).
+        size: the size tool run as ``size -A`` (default: size on PATH; none: no sections).
+    """
     out = Path(out_dir)
     rep = MemoryReport()
     for su in sorted(out.glob("*.su")):

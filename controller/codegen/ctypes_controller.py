@@ -36,7 +36,7 @@ _U8 = ctypes.POINTER(ctypes.c_uint8)
 
 
 def load_library(path: str | Path) -> ctypes.CDLL:
-    """Load libtsc.so and declare the entry points' signatures."""
+    """Load the libtsc.so at ``path`` and declare the entry points' signatures."""
     lib = ctypes.CDLL(str(path))
     lib.tsc_ctx_size.restype = ctypes.c_uint32
     lib.tsc_init.argtypes = [ctypes.c_void_p]
@@ -77,9 +77,16 @@ class CController:
     def from_controller(cls, ctrl: MpcController, out_dir: str | Path | None = None,
                         name: str = "mpc-c", table_type: str = "double",
                         estimator: OnlineEstimator | None = None) -> CController:
-        """Generate + compile the C library for ``ctrl`` (in a temporary directory by default)
-        and load it. estimator: the library also gets this state estimator
-        (``CEstimator(c.lib_path)`` runs it, controller/codegen/ctypes_estimator.py)."""
+        """Generate + compile the C library for ``ctrl`` and load it.
+
+        Args:
+            ctrl: an interior-point MpcController (export_controller checks the structure).
+            out_dir: build directory (default: a new temporary one).
+            name: the controller's name.
+            table_type: 'double' or 'float' (the large model tables, emitter.emit).
+            estimator: the library also gets this state estimator (``CEstimator(c.lib_path)``
+                runs it, controller/codegen/ctypes_estimator.py).
+        """
         out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="tsc_"))
         est = None if estimator is None else export_estimator(estimator)
         emit(export_controller(ctrl), out, table_type=table_type, estimator=est)
@@ -87,14 +94,21 @@ class CController:
 
     @property
     def stats(self) -> TscStats:
+        """A copy of the C controller's statistics (tsc_get_stats)."""
         out = TscStats()
         self.lib.tsc_get_stats(self._ctx, ctypes.byref(out))
         return out
 
     def reset(self) -> None:
+        """tsc_init: clear the controller before a new run."""
         self.lib.tsc_init(self._ctx)
 
     def command(self, meas: Measurement) -> np.ndarray:
+        """tsc_solve on meas.x (22,), SI; its return code is kept in ``last_return``.
+
+        Returns:
+            (4,) N, FL FR RL RR, inside the passivity region at meas.x's damper velocities.
+        """
         x = np.ascontiguousarray(meas.x, dtype=float)
         if x.shape != (N_STATES,):
             raise ValueError(f"CController.command: x must have shape ({N_STATES},), "
@@ -105,7 +119,14 @@ class CController:
         return u
 
     def step(self, frames: list[bytes | bytearray]) -> tuple[bytes, int]:
-        """tsc_step: the five TruckState frames (DBC order) -> (command frame, mode)."""
+        """tsc_step: the whole bus cycle with the passivity check and passive fallback.
+
+        Args:
+            frames: the five 8-byte TruckState frames, DBC order.
+
+        Returns:
+            (the 8-byte DamperCommand frame, its mode: TSC_MODE_* of templates/tsc.h).
+        """
         if len(frames) != 5 or any(len(f) != 8 for f in frames):
             raise ValueError("CController.step: need five 8-byte TruckState frames")
         ctypes.memmove(self._frames, b"".join(bytes(f) for f in frames), 40)
@@ -113,6 +134,7 @@ class CController:
         return bytes(self._cmd), int(mode)
 
     def quantize_forces(self, forces: np.ndarray) -> np.ndarray:
+        """(4,) N: what a receiver decodes of ``forces`` (4,) N sent in a DamperCommand frame."""
         f = np.ascontiguousarray(forces, dtype=float)
         out = np.empty(N_DAMPERS)
         self.lib.tsc_quantize_forces(f.ctypes.data_as(_D), out.ctypes.data_as(_D))
@@ -122,9 +144,18 @@ class CController:
 
 def cached_build(ctrl: MpcController, cache_dir: str | Path | None = None,
                  table_type: str = "double", estimator: OnlineEstimator | None = None) -> Path:
-    """libtsc.so for ``ctrl`` (and the state estimator when given), generated and compiled
-    once per distinct controller: the build directory is named after a hash of the exported
-    tables and the templates."""
+    """libtsc.so for ``ctrl``, generated and compiled once per distinct controller.
+
+    The build directory is named after a hash of the exported tables and the templates.
+
+    Args:
+        cache_dir: where the build directories live (default: the temporary directory).
+        table_type: 'double' or 'float' (emitter.emit).
+        estimator: the library also gets this state estimator.
+
+    Returns:
+        The path of libtsc.so.
+    """
     data = export_controller(ctrl)
     est = None if estimator is None else export_estimator(estimator)
     h = hashlib.sha256(table_type.encode())
@@ -148,17 +179,30 @@ def cached_build(ctrl: MpcController, cache_dir: str | Path | None = None,
 
 
 def make_c_mpc(params, design=None) -> CController:
-    """Registry-style factory ``(params, design_params)``: the generated C of ``make_mpc``'s
-    controller (same design options: None, a TruckParams or the options dict)."""
+    """Registry-style factory: the generated C of ``make_mpc``'s interior-point controller.
+
+    Args:
+        params: the truck (plant) parameters.
+        design: as make_mpc: None, a TruckParams or the options dict.
+    """
     return CController(cached_build(make_mpc(params, design, "ipm")), name="mpc-c")
 
 
 def make_c_mpc_with_estimator(params, design=None, sensors=None, settings=None
                               ) -> tuple[CController, CEstimator]:
-    """``make_c_mpc`` with the daemon's state estimator (``make_estimator`` on the MPC's design
-    parameters, the sensor set and settings) in the same generated library: (C MPC, C
-    estimator). The estimate of ``CEstimator.update`` is the state to give
-    ``CController.command``."""
+    """``make_c_mpc`` with the daemon's state estimator in the same generated library.
+
+    The estimate of ``CEstimator.update`` is the state to give ``CController.command``.
+
+    Args:
+        params: the truck (plant) parameters.
+        design: as make_mpc.
+        sensors: the SensorParams of ``make_estimator`` (on the MPC's design parameters).
+        settings: its EstimatorSettings.
+
+    Returns:
+        (C MPC, C estimator).
+    """
     mpc = make_mpc(params, design, "ipm")
     est, _ = make_estimator(mpc.design_params, sensors, settings)
     lib = cached_build(mpc, estimator=est)

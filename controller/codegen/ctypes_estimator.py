@@ -32,7 +32,10 @@ _D = ctypes.POINTER(ctypes.c_double)
 
 
 def load_estimator_library(path: str | Path) -> ctypes.CDLL:
-    """Load a libtsc.so that has the estimator and declare its entry points' signatures."""
+    """Load the libtsc.so at ``path`` and declare its estimator entry points' signatures.
+
+    Raises ValueError when the library has no state estimator.
+    """
     lib = ctypes.CDLL(str(path))
     if not hasattr(lib, "tsc_est_update"):
         raise ValueError(f"codegen: {path} has no state estimator (emit it with estimator=)")
@@ -77,8 +80,11 @@ class CEstimator:
     @classmethod
     def from_estimator(cls, est: OnlineEstimator, out_dir: str | Path | None = None
                        ) -> CEstimator:
-        """Generate + compile the C estimator for ``est`` (alone, in a temporary directory by
-        default) and load it."""
+        """Generate + compile the C estimator for ``est`` alone and load it.
+
+        Args:
+            out_dir: build directory (default: a new temporary one).
+        """
         out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="tsc_est_"))
         emit_estimator(export_estimator(est), out)
         return cls(build(out))
@@ -96,7 +102,7 @@ class CEstimator:
         return z
 
     def reset(self, z0: np.ndarray | None = None) -> None:
-        """tsc_est_reset: start again from z0 (default: static equilibrium)."""
+        """tsc_est_reset: start again from ``z0`` (n_z,) (default: static equilibrium)."""
         if z0 is None:
             self.lib.tsc_est_reset(self._ctx, None)
         else:
@@ -107,8 +113,15 @@ class CEstimator:
         self.lib.tsc_est_get(self._ctx, None, self._p[2], self._p[3])
 
     def update(self, readings: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """tsc_est_update: readings (16,) (NaN = missing), u_prev (4,) N the command acting
-        since the previous frame. Returns the (22,) estimate (a view: copy to keep)."""
+        """tsc_est_update: one estimator cycle.
+
+        Args:
+            readings: (16,) SI, CHANNELS order, NaN = missing.
+            u_prev: (4,) N, FL FR RL RR, the command acting since the previous frame.
+
+        Returns:
+            (22,) the estimate, SI (a view: copy to keep).
+        """
         self._r[:] = readings
         self._u[:] = u_prev
         self.lib.tsc_est_update(self._ctx, *self._p)
@@ -116,7 +129,7 @@ class CEstimator:
 
     @staticmethod
     def speed(readings: np.ndarray) -> float:
-        """The speed channel, m/s (passed through, not filtered)."""
+        """The speed channel of ``readings`` (16,), m/s (passed through, not filtered)."""
         return float(readings[SPEED])
 
 
@@ -136,17 +149,25 @@ class PairedEstimator:
 
     @property
     def x(self) -> np.ndarray:
+        """(22,) the Python estimate, SI."""
         return self.py.x
 
     @property
     def innovation(self) -> np.ndarray:
+        """The Python estimator's innovation, SI."""
         return self.py.innovation
 
     def reset(self, z0: np.ndarray | None = None) -> None:
+        """Reset both estimators to ``z0`` (n_z,) (default: static equilibrium)."""
         self.py.reset(z0)
         self.c.reset(z0)
 
     def update(self, readings: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Update both with ``readings`` (16,) and ``u_prev`` (4,) N; record the cycle.
+
+        Returns:
+            (22,) the Python estimate, SI.
+        """
         self.inputs.append((np.array(readings, float), np.array(u_prev, float)))
         first, second = (self.py, self.c) if len(self.inputs) % 2 else (self.c, self.py)
         t0 = time.perf_counter()
@@ -163,7 +184,11 @@ class PairedEstimator:
 
 
 def estimator_hash(data: ExportData, h=None):
-    """Update (or start) a sha256 with the estimator's templates and tables."""
+    """Update ``h`` (or start a sha256) with the estimator's templates and tables ``data``.
+
+    Returns:
+        The hash object.
+    """
     h = h or hashlib.sha256()
     for name in EST_TEMPLATE_FILES:
         h.update((TEMPLATES / name).read_bytes())
@@ -177,8 +202,15 @@ def estimator_hash(data: ExportData, h=None):
 def make_c_estimator(params: TruckParams, sensors: SensorParams | None = None,
                      settings: EstimatorSettings | None = None,
                      cache_dir: str | Path | None = None) -> tuple[CEstimator, SensorModel]:
-    """``make_estimator`` in C: (CEstimator, SensorModel) for the same arguments; the build is
-    cached in $TMPDIR/truck-hil-codegen-est-<hash of tables and templates>."""
+    """``make_estimator`` in C, for the same arguments.
+
+    Args:
+        cache_dir: where the build lives (default $TMPDIR), in
+            truck-hil-codegen-est-<hash of tables and templates>.
+
+    Returns:
+        (CEstimator, SensorModel).
+    """
     est, sm = make_estimator(params, sensors, settings)
     data = export_estimator(est)
     root = Path(cache_dir) if cache_dir is not None else Path(tempfile.gettempdir())

@@ -167,9 +167,17 @@ def _est_config_h(e: ExportData) -> str:
 
 
 def emit_estimator(est: ExportData, out_dir: str | Path) -> list[Path]:
-    """Write the estimator's files (templates tsc_est.h/.c, tsc_est_config.h, tsc_est_data.h/.c
-    from ``export_estimator``) into out_dir (created); returns the files written. Its tables
-    are always double (36 kB; the float option is for the MPC's large tables)."""
+    """Write the estimator's files into ``out_dir`` (created).
+
+    The templates tsc_est.h/.c, and tsc_est_config.h, tsc_est_data.h/.c from ``est``. Its
+    tables are always double (36 kB; the float option is for the MPC's large tables).
+
+    Args:
+        est: ``export_estimator``'s data.
+
+    Returns:
+        The files written.
+    """
     out = _start(out_dir, EST_TEMPLATE_FILES)
     texts = {EST_GENERATED_FILES[0]: _est_config_h(est),
              "tsc_est_data.h": _data_h(est, "double", "tsc_est_data"),
@@ -195,11 +203,19 @@ def _write(out: Path, texts: dict[str, str]) -> list[Path]:
 
 def emit(e: ExportData, out_dir: str | Path, table_type: str = "double",
          estimator: ExportData | None = None) -> list[Path]:
-    """Write the library into out_dir (created); returns the files written. table_type
-    "float" stores the large model tables as float (half the flash; arithmetic stays double,
-    results then differ from Python at the float rounding level, see docs/embedded-c.md).
-    estimator: ``export_estimator``'s data: the library also gets the state estimator
-    (tsc_est.*, one Makefile and libtsc for both)."""
+    """Write the library into ``out_dir`` (created).
+
+    Args:
+        e: ``export_controller``'s data.
+        table_type: "double", or "float": the large model tables as float (half the flash;
+            arithmetic stays double, results then differ from Python at the float rounding
+            level, see docs/embedded-c.md).
+        estimator: ``export_estimator``'s data: the library also gets the state estimator
+            (tsc_est.*, one Makefile and libtsc for both); None removes a stale one.
+
+    Returns:
+        The files written.
+    """
     if table_type not in ("double", "float"):
         raise ValueError(f"codegen: table_type must be 'double' or 'float', got {table_type!r}")
     out = _start(out_dir, TEMPLATE_FILES)

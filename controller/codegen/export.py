@@ -35,9 +35,15 @@ class ExportData:
 
 
 def default_safety_limits(ctrl: MpcController, codec: Codec) -> SafetyLimits:
-    """The daemon's default safety limits (controller/daemon/loop_base.py with a default config):
-    force_max = the largest DBC force grid point <= dampers.f_max, tolerance = half the DBC
-    force resolution + 1 uN."""
+    """The daemon's default safety limits (controller/daemon/loop_base.py, default config).
+
+    force_max = the largest DBC force grid point <= dampers.f_max (N), region tolerance = half
+    the DBC force resolution + 1 uN, force rate 2.4e6 N/s, cycle time 0.005 s.
+
+    Args:
+        ctrl: the controller (its truck's damper parameters).
+        codec: the DBC codec (the DamperCommand force scaling).
+    """
     d = ctrl.params.dampers
     lay = codec.layouts[dbm.COMMAND_MESSAGE]
     step = float(lay.scales[lay.index("force_fl")])
@@ -74,7 +80,13 @@ def _check_structure(ctrl: MpcController) -> None:
 
 def export_controller(ctrl: MpcController, codec: Codec | None = None,
                       limits: SafetyLimits | None = None) -> ExportData:
-    """All tables and constants of the generated library for this controller and DBC."""
+    """All tables and constants of the generated library for ``ctrl`` and the DBC.
+
+    Args:
+        ctrl: an interior-point MpcController (its structure is checked: ValueError).
+        codec: the DBC codec (default: Codec()).
+        limits: the safety limits (default: :func:`default_safety_limits`).
+    """
     _check_structure(ctrl)
     codec = codec or Codec()
     limits = limits or default_safety_limits(ctrl, codec)
@@ -140,10 +152,12 @@ def _export_dbc(e: ExportData, codec: Codec) -> None:
 
 
 def export_estimator(est: OnlineEstimator) -> ExportData:
-    """The tables and dimensions of the generated estimator (templates/tsc_est.c) for one
-    ``OnlineEstimator`` (controller/estimation/online.py), read from ``est.tables()``: a retune
-    of its matrices or settings changes only these, never the C. Arrays are named ``est_*``
-    (C symbols ``tsc_est_*``), dimensions become ``TSC_EST_*``."""
+    """The tables and dimensions of the generated estimator (templates/tsc_est.c) for ``est``.
+
+    Read from ``est.tables()`` (controller/estimation/online.py): a retune of its matrices or
+    settings changes only these, never the C. Arrays are named ``est_*`` (C symbols
+    ``tsc_est_*``), dimensions become ``TSC_EST_*``; ValueError where the shapes do not fit.
+    """
     t = est.tables()
     Ad, Bd, C = t["Ad"], t["Bd"], t["C"]
     nz, ny, nu = Ad.shape[0], C.shape[0], Bd.shape[1]

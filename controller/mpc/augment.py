@@ -10,8 +10,18 @@ from controller.design_model import StateSpace
 
 
 def with_lag(sys: StateSpace, tau: float) -> StateSpace:
-    """Append the dampers' first-order lag w' = (u - w)/tau: the force acting is w (a state),
-    the input is the demand. Outputs' direct force terms move onto w."""
+    """Append the dampers' first-order lag w' = (u - w)/tau to ``sys``.
+
+    The force acting is w (a state), the input is the demand. Outputs' direct force terms move
+    onto w.
+
+    Args:
+        sys: n states, m inputs (the forces).
+        tau: the lag's time constant, s (> 0).
+
+    Returns:
+        The system with n + m states (lag states ``lag_<input>`` last) and D = 0.
+    """
     n, m = sys.B.shape
     A = np.block([[sys.A, sys.B], [np.zeros((m, n)), -np.eye(m) / tau]])
     B = np.vstack([np.zeros((n, m)), np.eye(m) / tau])
@@ -28,8 +38,17 @@ Y_BP_Z, Y_BP_X = 19, 20  # b-pillar acceleration rows of the design model's outp
 
 
 def tf2ss(num, den) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Controllable canonical form (A, B, C, D) of a proper SISO transfer function num/den
-    (coefficients highest power first). Local, because importing scipy.signal takes seconds."""
+    """Controllable canonical form of a proper SISO transfer function num/den.
+
+    Local, because importing scipy.signal takes seconds.
+
+    Args:
+        num: numerator coefficients, highest power first (degree <= that of den).
+        den: denominator coefficients, highest power first (order n).
+
+    Returns:
+        (A (n, n), B (n,), C (n,), D scalar).
+    """
     den = np.asarray(den, dtype=float)
     num = np.asarray(num, dtype=float)
     den, num = den / den[0], num / den[0]
@@ -49,7 +68,15 @@ def with_iso_filters(sys: StateSpace) -> StateSpace:
     """Append Wk (b-pillar z'') and Wd (b-pillar x'') filter states and their two outputs.
 
     Filter f: x_f' = A_f x_f + B_f y_in, y_f = C_f x_f + D_f y_in with y_in = C_in x + D_in u,
-    so the cascade stays linear in (x, x_f) and u (the filter input is a model output)."""
+    so the cascade stays linear in (x, x_f) and u (the filter input is a model output).
+
+    Args:
+        sys: the normalised system with the 21 design-model outputs (rows Y_BP_Z, Y_BP_X).
+
+    Returns:
+        The system with the filter states ``iso_<q>`` last and 23 outputs (+ bpillar_z_wk,
+        bpillar_x_wd).
+    """
     A, B, C, D = sys.A, sys.B, sys.C, sys.D
     blocks = []
     for row, (num, den) in ((Y_BP_Z, WK_FIT), (Y_BP_X, WD_FIT)):
@@ -77,7 +104,7 @@ def with_iso_filters(sys: StateSpace) -> StateSpace:
 
 
 def pad_outputs(sys: StateSpace) -> StateSpace:
-    """Two zero rows in place of the ISO-filtered outputs (iso_filters off)."""
+    """``sys`` with two zero output rows in place of the ISO-filtered ones (iso_filters off)."""
     z = np.zeros((2, sys.A.shape[0]))
     return StateSpace(sys.A, sys.B, np.vstack([sys.C, z]), np.vstack([sys.D, z[:, :4] * 0]),
                       sys.state_names, sys.input_names,

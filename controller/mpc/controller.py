@@ -120,6 +120,7 @@ class MpcController:
         return np.array(out), change
 
     def reset(self) -> None:
+        """Clear the previous command, internal states, statistics and the road source."""
         self._u_prev = np.zeros(4)
         self._z = np.zeros(self.formulation.n_internal)
         self.stats = MpcStats()
@@ -132,16 +133,32 @@ class MpcController:
             self.solver.reset()
 
     def road_forces(self, meas: Measurement) -> np.ndarray | None:
-        """R of controller/mpc/preview.py (normalised road forces over the preview) for this
-        cycle, from ``self.preview`` (None: no preview known, the QP predicts with R = 0)."""
+        """R of Eq. P.1 for the cycle of ``meas``, from ``self.preview``.
+
+        Returns:
+            (n_road_in,) road forces over the preview, normalised by u_max; None without a road
+            source (the QP then predicts with R = 0).
+        """
         src = self.preview
         return None if src is None else src.road_forces(meas, self.formulation)
 
     def passive_force(self, v: np.ndarray) -> np.ndarray:
-        """Passive emulation saturated onto the damper's region (the fallback), N."""
+        """The fallback: passive emulation -b_pass v saturated onto the damper's region.
+
+        Args:
+            v: (4,) damper velocities, m/s, FL FR RL RR.
+
+        Returns:
+            (4,) N, FL FR RL RR.
+        """
         return self.region.saturate(v, -self.b_pass * v)
 
     def command(self, meas: Measurement) -> np.ndarray:
+        """One MPC cycle (module docstring): QP, solve, final saturation, or the fallback.
+
+        Returns:
+            (4,) N, FL FR RL RR: inside the passivity region at the measured damper velocity.
+        """
         t0 = time.perf_counter()
         x = np.asarray(meas.x, dtype=float)
         v = x[11:15]
@@ -202,11 +219,17 @@ class MpcController:
 
 
 def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcController:
-    """Registry factory. design: None (design model from the loaded truck), a TruckParams
-    (``--design-params FILE``), or a dict with optional keys 'design_params' (TruckParams),
-    'preset' ('tuned' (default) or 'thesis'), 'settings' (MpcSettings, overrides the preset),
-    'time_budget_s' (float), 'preview' (PREVIEW_KINDS) with 'road_estimate' (ROAD_ESTIMATES,
-    attach_preview)."""
+    """Registry factory of the MPC.
+
+    Args:
+        params: the truck (plant) parameters; the damper region comes from them.
+        design: None (design model from the loaded truck), a TruckParams
+            (``--design-params FILE``), or a dict with optional keys 'design_params'
+            (TruckParams), 'preset' (a key of PRESETS, default 'tuned'), 'settings'
+            (MpcSettings, overrides the preset), 'time_budget_s' (s), 'preview'
+            (PREVIEW_KINDS) with 'road_estimate' (ROAD_ESTIMATES, attach_preview).
+        solver: 'ipm', 'osqp' or 'daqp'.
+    """
     if design is None or isinstance(design, TruckParams):
         return MpcController(params, design, solver=solver)
     if isinstance(design, dict):
@@ -237,10 +260,20 @@ DEFAULT_ROAD_ESTIMATE = "smoothed"
 
 def attach_preview(ctrl: MpcController, kind: str,
                    road_estimate: str | None = None) -> MpcController:
-    """Give ``ctrl`` (built with MpcSettings.preview_s > 0) its road source (road_map.py,
-    road_estimate.py) and, for 'oracle' and 'sensor', the preview sensor it expects on the truck
-    (``preview_sensor``: plant/params/preview_oracle.yaml, preview.yaml; offline runs attach it,
-    hil/offline.py). road_estimate: ROAD_ESTIMATES, for 'sensor' (None: the default)."""
+    """Give ``ctrl`` its road source (road_map.py, road_estimate.py) and name.
+
+    For 'oracle' and 'sensor' also the preview sensor it expects on the truck
+    (``preview_sensor``: plant/params/preview_oracle.yaml, preview.yaml; offline runs attach
+    it, hil/offline.py).
+
+    Args:
+        ctrl: an MPC built with MpcSettings.preview_s > 0.
+        kind: one of PREVIEW_KINDS.
+        road_estimate: one of ROAD_ESTIMATES, for 'sensor' only (None: the default).
+
+    Returns:
+        ``ctrl``, changed in place.
+    """
     from controller.mpc.road_estimate import SmoothedPreview
     from controller.mpc.road_map import LookAheadPreview, WheelbasePreview
     from plant.preview import DEFAULT_PREVIEW, ORACLE_PREVIEW, load_preview

@@ -23,12 +23,12 @@ OSQP path's) nor than the re-solve the OSQP path makes.
 
 Warm start across cycles: the accepted answer's working set, as it was (a constraint of
 group g, of a u_0 bound or of rattle row i active again where its group kept its side). Shifting
-it with the horizon (group g + 4 of the last cycle is group g now, ``shift_horizon``) was tried
-and measured worse: on 2000 closed-loop QPs (random road, fixed pattern) DAQP needed 45743
-iterations cold, 28464 warm-started from the shifted set and 13677 from the unshifted one
-(p50 22 / 13 / 6 per QP; with the re-solves 56502 / 39409 / 25198): the active rows stay at the
-same place in the 35 ms input horizon from one 5 ms cycle to the next. A warm start that DAQP
-rejects is retried cold.
+it with the horizon (group g + 4 of the last cycle is group g now, ``shift_horizon``) starts
+DAQP further from the optimum: on 2000 closed-loop QPs (random road, fixed pattern) DAQP
+needs 45743 iterations cold, 28464 warm-started from the shifted set and 13677 from the
+unshifted one (p50 22 / 13 / 6 per QP; with the re-solves 56502 / 39409 / 25198): the active
+rows stay at the same place in the 35 ms input horizon from one 5 ms cycle to the next. A
+warm start that DAQP rejects is retried cold.
 
 Keeping the deadline. DAQP's own time limit is not active in the wheel's build, so the budget
 is an iteration cap: the solves of one cycle share ``max_iter_cycle`` DAQP iterations (each
@@ -95,11 +95,15 @@ class _Workspace:
         self.iter_limit = int(self.settings["iter_limit"])
 
     def fits(self, qp: QpData) -> bool:
+        """Whether this workspace was set up for ``qp``'s A_plus and H."""
         return qp.A_plus is self.A_plus and qp.H is self.H
 
     def load_rattle(self, qp: QpData) -> bool:
-        """Write the cycle's rattle rows into the slots (only the slots whose row changed);
-        True if A changed."""
+        """Write the rattle rows of ``qp`` into the slots (only the slots whose row changed).
+
+        Returns:
+            True if A changed (ValueError if the rows exceed the slots).
+        """
         n_rs = qp.A_rs.shape[0]
         if n_rs > self.slots:
             raise ValueError(f"DaqpSolver: {n_rs} rattle-space rows but only {self.slots} "
@@ -114,8 +118,11 @@ class _Workspace:
         return True
 
     def bounds(self, qp: QpData, prep: np.ndarray) -> None:
-        """Bounds of every row for the side of each passivity row prep = repeat(p, r)
-        (infinite on the side p moves away from)."""
+        """Bounds of every row of ``qp`` into bl, bu (infinite on the side p moves away from).
+
+        Args:
+            prep: (n_pass,) +-1, the side of each passivity row, repeat(p, r).
+        """
         n_pass, n_rs = self.n_pass, qp.A_rs.shape[0]
         neg = prep < 0
         bl, bu = self.bl[4:4 + n_pass], self.bu[4:4 + n_pass]
@@ -129,9 +136,18 @@ class _Workspace:
             self.bl[4 + n_pass + n_rs:] = -_INF
 
     def set_sense(self, start: WorkingSet | None, prep: np.ndarray, qp: QpData) -> bool:
-        """Mark ``start``'s constraints active for the row sides prep = repeat(p, r) (a
-        passivity row only where its group kept its side); cold (all zero) without a start.
-        True if any is marked."""
+        """Mark ``start``'s constraints active for this cycle's row sides.
+
+        A passivity row only where its group kept its side; cold (all zero) without a start.
+
+        Args:
+            start: the working set to start from, or None (cold).
+            prep: (n_pass,) +-1, the side of each passivity row, repeat(p, r).
+            qp: the cycle's QP (its rattle rows by rs_index).
+
+        Returns:
+            True if any constraint is marked.
+        """
         sense = self.sense
         sense.fill(0)
         if start is None:
@@ -145,7 +161,15 @@ class _Workspace:
 
     def run(self, f: np.ndarray | None, a_changed: bool, iter_limit: int
             ) -> tuple[np.ndarray, int, int, float, np.ndarray]:
-        """Update and solve: (x, iterations, exit flag, objective, duals)."""
+        """Update DAQP (``f`` when given, A when ``a_changed``, the bounds, sense) and solve.
+
+        Args:
+            f: (n_u,) linear term 2 g, or None to keep the last one.
+            iter_limit: DAQP iterations allowed to this solve.
+
+        Returns:
+            (x (n_u,), iterations, exit flag, objective, duals (m,)).
+        """
         if iter_limit != self.iter_limit:
             self.settings["iter_limit"] = self.iter_limit = iter_limit
             self.model.settings = self.settings
@@ -157,7 +181,7 @@ class _Workspace:
         return x, int(info["iterations"]), int(flag), float(fval), info["lam"]
 
     def violation(self, x: np.ndarray) -> float:
-        """Largest bound violation of x over every row (<= 0 if feasible)."""
+        """Largest bound violation of ``x`` (n_u,) over every row (<= 0 if feasible)."""
         res, tmp = self.res, self.tmp
         res[:4] = x[:4]
         np.dot(self.A, x, out=res[4:])
@@ -166,8 +190,12 @@ class _Workspace:
         return max(float(tmp.max()), float(res.max()))
 
     def working_set(self, qp: QpData, x: np.ndarray, lam: np.ndarray) -> WorkingSet:
-        """The active set of DAQP's answer: nonzero duals, lam < 0 at a lower bound (code 3),
-        lam > 0 at an upper one (code 1)."""
+        """The active set of DAQP's answer ``x`` for ``qp`` by meaning.
+
+        Args:
+            lam: (m,) DAQP's duals: nonzero where active, < 0 at a lower bound (code 3), > 0 at
+                an upper one (code 1).
+        """
         n, n_rs = 4 + self.n_pass, qp.A_rs.shape[0]
         s = np.sign(lam[:n])
         codes = (s * s * (2.0 - s)).astype(np.intc)
@@ -185,8 +213,8 @@ class DaqpSolver:
     cycle together (default 300); min_resolve_iter: fewest iterations worth a re-solve;
     max_resolves: re-solves after re-reading p (default 3; 0: the fixed pattern only);
     warm_start: start from the last cycle's working set (else cold every cycle);
-    shift_horizon: shift that working set one step (default False: measured to start DAQP
-    further from the optimum, module docstring);
+    shift_horizon: shift that working set one step (default False: it starts DAQP further
+    from the optimum, module docstring);
     rs_slots: rattle-space rows of the second workspace (default MpcSettings.rs_rows_max);
     further keywords are DAQP settings. One instance per controller (it keeps the working set
     between calls)."""
@@ -215,10 +243,16 @@ class DaqpSolver:
         self.fallbacks = 0  # cycles answered by the interior-point fallback
 
     def reset(self) -> None:
+        """Drop the warm start (the last cycle's working set)."""
         self._last = None
 
     def group_velocity(self, qp: QpData, U: np.ndarray) -> np.ndarray:
-        """(n_groups,) predicted damper velocity each passivity group's side follows, m/s."""
+        """(n_groups,) damper velocity (m/s) each passivity group's side follows at ``U``.
+
+        Args:
+            qp: the cycle's QP (its x0).
+            U: (n_u,) normalised input sequence.
+        """
         if self._gv is not None:
             return self._gv(qp.x0, U)
         v = self.formulation.predicted_velocity(qp.x0, U)
@@ -233,6 +267,17 @@ class DaqpSolver:
         return ws
 
     def solve(self, qp: QpData, time_budget_s: float | None = None) -> SolveResult:
+        """The cycle's answer: DAQP over re-read side patterns, else the IP fallback.
+
+        Args:
+            qp: the cycle's QP (MpcFormulation.qp).
+            time_budget_s: wall time, s, checked before each solve; the IP fallback gets what
+                is left (None: no limit).
+
+        Returns:
+            The lowest-objective answer of the patterns solved (or the IP fallback's), with its
+            p (n_groups,), u_0 clipped into its box.
+        """
         t0 = time.perf_counter()
         deadline = None if time_budget_s is None else t0 + time_budget_s
         ws = self._workspace(qp)

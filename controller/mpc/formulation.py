@@ -178,6 +178,7 @@ class InnerRegion:
 
     @classmethod
     def from_region(cls, region: PassivityRegion, fractions: tuple[float, ...]) -> InnerRegion:
+        """Inner region of ``region``: chords from v = 0 to nodes F(v_j)/f_max = ``fractions``."""
         fr = np.asarray(fractions, dtype=float)
         v = np.concatenate([[0.0], region.f_max / region.c_max * np.arctanh(fr)])
         F = region.f_max * np.tanh(region.c_max * v / region.f_max)
@@ -186,12 +187,12 @@ class InnerRegion:
         return cls(c_min=region.c_min, a=a, b=b, cap=float(F[-1]))
 
     def upper(self, speed: np.ndarray) -> np.ndarray:
-        """Largest admissible |u| (N) at |v| = speed (m/s)."""
+        """Largest admissible |u| (N) at |v| = ``speed`` (m/s, any shape: the result's)."""
         s = np.asarray(speed, dtype=float)[..., None]
         return np.minimum(np.min(self.a + self.b * s, axis=-1), self.cap)
 
     def box(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Signed (lo, hi) force bounds (N) at velocity v; empty (lo > hi) where no force fits."""
+        """Signed (lo, hi) bounds (N, shape of v) at velocity ``v`` (m/s); lo > hi: none fits."""
         v = np.asarray(v, dtype=float)
         s = np.abs(v)
         lo_m, hi_m = self.c_min * s, self.upper(s)
@@ -228,16 +229,17 @@ class QpData:
 
     @property
     def n_u(self) -> int:
+        """Number of QP variables, 4 Nu."""
         return self.H.shape[0]
 
     def passivity_rows(self, p: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(A, b) of the passivity rows for side pattern p (default: the current one)."""
+        """(A, b) of the passivity rows A U >= b at side pattern ``p`` (n_groups,); None: self.p."""
         p = self.p if p is None else p
         pr = np.repeat(p, self.rows_per_group)
         return pr[:, None] * self.A_plus, self.b_const + pr * self.b_var
 
     def all_rows(self, p: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(A, b) of every constraint, A U >= b (passivity, u_0 box, rattle space)."""
+        """(A (m, n_u), b (m,)) of every row A U >= b: passivity at ``p``, u_0 box (8), rattle."""
         A_sa, b_sa = self.passivity_rows(p)
         n = self.n_u
         E = np.eye(n)[:4]
@@ -246,6 +248,7 @@ class QpData:
         return A, b
 
     def objective(self, U: np.ndarray) -> float:
+        """U^T H U + 2 g^T U at ``U`` (n_u,): Eq. 3.9 without its constant terms."""
         return float(U @ self.H @ U + 2 * self.g @ U)
 
 
@@ -455,15 +458,20 @@ class MpcFormulation:
         return A_plus, Bvx, -np.tile(gamma, n_groups)
 
     def group_velocity(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """(n_groups,) predicted damper velocity each passivity group's side follows, m/s."""
+        """(n_groups,) velocity (m/s) each group's side follows at x0 (nxe,) and U (n_u,)."""
         return self.Mgx @ x0 + self.MgU @ U
 
     # -- per cycle --------------------------------------------------------------------------
     def predict_x0(self, x: np.ndarray, u_prev_n: np.ndarray,
                    z: np.ndarray | None = None, road: np.ndarray | None = None) -> np.ndarray:
-        """Eq. 3.1: state at t_i + tau_c from the measured state x (22,), the previous command
-        and the controller's internal states z (damper lag, ISO filters; zeros if None); with
-        preview, road (n_road_in,) = R (its block 0 acts over [t_i, t_i + tau_c])."""
+        """Eq. 3.1: the state x^0 (nx,) at t_i + tau_c, when u_i starts to act.
+
+        Args:
+            x: (22,) measured relative state, SI.
+            u_prev_n: (4,) previous command / u_max, acting until t_i + tau_c.
+            z: (n_internal,) internal states (road force, damper lag, ISO filters); None: zeros.
+            road: (n_road_in,) R (preview only); its block 0 acts over [t_i, t_i + tau_c].
+        """
         if self.n_internal:
             x = np.concatenate([x, np.zeros(self.n_internal) if z is None else z])
         x0 = self.A_tau @ x + self.B_tau @ u_prev_n
@@ -472,20 +480,20 @@ class MpcFormulation:
         return x0
 
     def next_internal(self, x0: np.ndarray, u_sent_n: np.ndarray) -> np.ndarray:
-        """Internal states (lag, filters) at t_{i+1} from the prediction x^0 at t_i + tau_c and
-        the command just sent (acting from t_i + tau_c), normalised."""
+        """(n_internal,) internal states at t_{i+1} from x0 = x^0 and u_sent_n (4,) sent / u_max."""
         if not self.n_internal:
             return np.zeros(0)
         return (self._A_rest @ x0[:self.nx] + self._B_rest @ u_sent_n)[22:]
 
     def u0_box(self, v_pred: np.ndarray, v_meas: np.ndarray | None) -> tuple[np.ndarray,
                                                                                np.ndarray]:
-        """Normalised bounds of the sent input: inner region at the predicted velocity,
-        intersected with the one at the measured velocity (that one alone where the
-        intersection is empty, i.e. the velocity changes sign within tau_c).
+        """(lo, hi) (4,) each, / u_max: bounds of the sent input u_0 (Eq. 3.6 at k = 0).
 
-        Four dampers: computed on Python floats (the same IEEE operations as the vectorised
-        form in controller/mpc/reference.py, without the numpy call overhead); finite input."""
+        The inner region at the predicted velocity v_pred (4,) m/s, intersected with the one at
+        the measured velocity v_meas (4,) m/s (that one alone where the intersection is empty,
+        i.e. the velocity changes sign within tau_c; None: v_pred only). Computed on Python
+        floats (the same IEEE operations as the vectorised form in controller/mpc/reference.py,
+        without the numpy call overhead); finite input."""
         wmin = self.settings.min_box_width
         chords, cmin, cap = self._box_chords, self._cmin_n, self._cap_n
         vp = np.asarray(v_pred, dtype=float).tolist()
@@ -521,9 +529,11 @@ class MpcFormulation:
 
     def passive_emulation(self, x0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
-        """Eq. 3.16: (U^0, p). u_k = -b_pass v_k with p_k = sign(v_k), strictly inside side p_k
-        of the (overlapped) inner region; u_0 strictly inside its box. Closed form when no
-        clamping is needed for k >= 1 (the usual case), else forward substitution."""
+        """Eq. 3.16: (U^0 (n_u,), p (n_groups,) +-1) from x0 (nxe,) and the u_0 box (4,) each.
+
+        u_k = -b_pass v_k with p_k = sign(v_k), strictly inside side p_k of the (overlapped)
+        inner region; u_0 strictly inside [box_lo, box_hi]. Closed form when no clamping is
+        needed for k >= 1 (the usual case), else forward substitution."""
         # u0 = clip(-b_pass v0, lo + 0.05 w, hi - 0.05 w), w = hi - lo, on Python floats
         u0 = np.array([min(max(nb * v, lo + 0.05 * (hi - lo)), hi - 0.05 * (hi - lo))
                        for nb, v, lo, hi in zip(self._neg_b_pass_n, x0[11:15].tolist(),
@@ -632,10 +642,15 @@ class MpcFormulation:
 
     def qp(self, x: np.ndarray, u_prev_n: np.ndarray, v_meas: np.ndarray | None = None,
            z: np.ndarray | None = None, road: np.ndarray | None = None) -> QpData:
-        """Build the QP of one cycle from the measured relative state x (22,), the previous
-        normalised command u_prev_n (4,), the internal states z (see predict_x0) and, with
-        preview, the normalised road forces R (n_road_in,; None: zeros). QpData.x0 is then
-        the extended [x0, R[4:]]."""
+        """Build the QP of one cycle (Eq. 3.1-3.25, module docstring).
+
+        Args:
+            x, u_prev_n, z, road: as :meth:`predict_x0` (road None: zeros with preview).
+            v_meas: (4,) measured damper velocity, m/s (None: the box at the predicted one only).
+
+        Returns:
+            QpData; its x0 is the extended [x^0, R] (nxe,) with preview.
+        """
         st = self.settings
         x0 = self.predict_x0(np.asarray(x, dtype=float), u_prev_n, z, road)
         if self.n_preview:
@@ -677,5 +692,5 @@ class MpcFormulation:
                       A_rs=A_rs, b_rs=b_rs, rs_index=near, U0=U0, x0=x0, v0=v0)
 
     def predicted_velocity(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """(nu*4,) predicted damper velocities over the input horizon, m/s."""
+        """(4 Nu,) damper velocities (m/s) over the input horizon at x0 (nxe,), U (n_u,)."""
         return self.Mvx @ x0 + self.MvU @ U

@@ -56,7 +56,7 @@ _ETA_FAST = 0.999  # largest eta for which the fast-path slack argument holds wi
 
 @dataclass
 class SolveResult:
-    """Solver outcome (U normalised input sequence)."""
+    """Solver outcome: U (n_u,) the normalised input sequence (u / u_max, u_0 first)."""
 
     U: np.ndarray
     iterations: int
@@ -68,6 +68,7 @@ class SolveResult:
 
     @property
     def success(self) -> bool:
+        """Status 'ok' or 'budget' and a finite U."""
         return self.status in ("ok", "budget") and bool(np.isfinite(self.U).all())
 
 
@@ -100,11 +101,12 @@ class _Work:
         self.tmp = np.empty(n)
 
     def fits(self, qp: QpData, m: int) -> bool:
+        """Whether these arrays serve ``qp`` (same A_plus, H and r) with ``m`` rows in all."""
         return (qp.A_plus is self.A_plus and qp.H is self.H and m <= self.m_max
                 and qp.rows_per_group == self.r)
 
     def flip(self, g: int) -> None:
-        """Negate the rows of passivity group g (Eq. 3.18)."""
+        """Negate the rows of passivity group ``g`` and its side in p_A (Eq. 3.18)."""
         rows = slice(g * self.r, g * self.r + self.r)
         self.A[rows] *= -1.0
         self.p_A[g] = -self.p_A[g]
@@ -148,6 +150,16 @@ class InteriorPointSolver:
         return A, b
 
     def solve(self, qp: QpData, time_budget_s: float | None = None) -> SolveResult:
+        """Algorithm 2 on one cycle's QP from its strictly feasible U0.
+
+        Args:
+            qp: the cycle's QP (MpcFormulation.qp).
+            time_budget_s: wall time, s; when it runs out the current (feasible) iterate is
+                returned with status 'budget' (None: no limit).
+
+        Returns:
+            U (n_u,), iterations, status, side switches, objective and the final p (n_groups,).
+        """
         t0 = time.perf_counter()
         deadline = None if time_budget_s is None else t0 + time_budget_s
         eta, mu = self.eta, self.mu

@@ -25,8 +25,21 @@ from plant.params import TruckParams, load_params
 
 def iso_terms(states: np.ndarray, forces: np.ndarray, ts: float, weights: Weights,
               design: TruckParams | None = None) -> np.ndarray:
-    """(n,) per-sample (W_k a_z,wk)^2 + (W_d a_x,wd)^2 of the normalised b-pillar accelerations
-    filtered by the Wk / Wd fits (filter states start at zero at the first sample)."""
+    """Per-sample ISO terms of the MPC objective along a plant run.
+
+    (W_k a_z,wk)^2 + (W_d a_x,wd)^2 of the normalised b-pillar accelerations filtered by the
+    Wk / Wd fits (filter states start at zero at the first sample).
+
+    Args:
+        states: (n, 22) relative states, SI (plant/state.py order).
+        forces: (n, 4) N, FL FR RL RR, the damper forces applied.
+        ts: sample time of the run, s (the zero-order hold of the filters).
+        weights: Weights.bpillar_z_wk, bpillar_x_wd (a 0 weight skips its filter).
+        design: the design model's truck (default: the loaded one).
+
+    Returns:
+        (n,) the weighted, squared filtered terms.
+    """
     model = build_design_model(design if design is not None else load_params())
     sys = model.relative(cb=0.0)
     y = (states @ sys.C.T + forces @ sys.D.T) / model.maxima.outputs()

@@ -22,9 +22,8 @@ The solves of one cycle therefore share one budget ``max_iter_cycle`` (default: 
 iterations, about 0.4 ms of thread CPU here); the re-solve gets what the first solve left, and
 is skipped when fewer than ``min_resolve_iter`` remain (the first solve's answer and pattern
 are kept). A solve that stops on the budget (or on ``time_budget_s``, OSQP's time_limit)
-answers with its last ADMM iterate, u_0 clipped into its realisable box, status "budget": the
-same fallback as before the budget, only more often (docs/control.md: its cost in accuracy and
-on the road).
+answers with its last ADMM iterate, u_0 clipped into its realisable box, status "budget"
+(docs/control.md: its cost in accuracy and on the road).
 """
 
 from __future__ import annotations
@@ -84,7 +83,13 @@ class _Problem:
         self.zero_y = np.zeros(self.m)  # duals for a warm start after another problem's cycle
 
     def update_vectors(self, q: np.ndarray | None, lo: np.ndarray, hi: np.ndarray) -> None:
-        """OSQP update of q (if given), l and u (infinite bounds as +-OSQP_INFTY)."""
+        """OSQP update of ``q`` (if given), l = ``lo`` and u = ``hi`` (inf as +-OSQP_INFTY).
+
+        Args:
+            q: (n_u,) linear term 2 g, or None to keep the last one.
+            lo: (m,) lower bounds of the rows.
+            hi: (m,) upper bounds of the rows.
+        """
         if self._ext is None:
             if q is None:
                 self.prob.update(l=lo, u=hi)
@@ -96,10 +101,11 @@ class _Problem:
         self._ext.update_data_vec(q=q, l=self._l, u=self._u)
 
     def warm(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
+        """Warm-start OSQP from primal ``x`` (n_u,) and, if given, duals ``y`` (m,)."""
         (self._ext or self.prob).warm_start(x, y)
 
     def run(self) -> tuple[np.ndarray, int, int]:
-        """Solve: (x (a fresh array), iterations, OSQP status value)."""
+        """Solve: (x (n_u,) a fresh array, iterations, OSQP status value)."""
         if self._ext is None:
             res = self.prob.solve(raise_error=False)
             return np.asarray(res.x, dtype=float), int(res.info.iter), int(res.info.status_val)
@@ -109,6 +115,7 @@ class _Problem:
         return ext.solution.x, int(info.iter), int(info.status_val)
 
     def update_slots(self, qp: QpData) -> None:
+        """Write the rattle rows of ``qp`` into the slots whose row changed (Ax update)."""
         n_rs = qp.A_rs.shape[0]
         if not n_rs:
             return  # unused slots keep their values (their bounds are infinite)
@@ -121,8 +128,10 @@ class _Problem:
             self.slot_content[changed] = want[changed]
 
     def limit(self, max_iter: int, time_limit: float | None) -> None:
-        """Set max_iter (and time_limit, s) only when they change (the wrapper's
-        update_settings costs ~7 us, the extension's ~0.4 us)."""
+        """Set ``max_iter`` and ``time_limit`` (s; None: none) only when they change.
+
+        Only on a change: the wrapper's update_settings costs ~7 us, the extension's ~0.4 us.
+        """
         if time_limit is None and not self.timed and max_iter == self.max_iter:
             return
         tl = _NO_TIME_LIMIT if time_limit is None else time_limit
@@ -140,13 +149,12 @@ class OsqpSolver:
 
     eps: OSQP eps_abs = eps_rel (default 2e-3: on the split problem, whose relative termination
     test counts no placeholder rattle rows, this takes a median 35 iterations for the u_0
-    accuracy of 1e-3 on a problem padded with the 16 rows); max_iter: iterations of
-    one solve (default 120);
-    max_iter_cycle: iterations of all solves of one cycle together (default None: the same
-    max_iter, shared by the first solve and the re-solve; max_iter=200, max_iter_cycle=400 is
-    the setting before the budget); min_resolve_iter: fewest iterations worth a re-solve;
-    split_rattle: a second OSQP problem without the rattle-space slots for the cycles without
-    rattle rows (False: one problem for all cycles, as before)."""
+    accuracy of 1e-3 on a problem padded with the 16 rows); max_iter: iterations of one solve
+    (default 120); max_iter_cycle: iterations of all solves of one cycle together (default
+    None: the same max_iter, shared by the first solve and the re-solve); min_resolve_iter:
+    fewest iterations worth a re-solve; split_rattle: a second OSQP problem without the
+    rattle-space slots for the cycles without rattle rows (False: one problem for all
+    cycles)."""
 
     name = "osqp"
 
@@ -173,8 +181,7 @@ class OsqpSolver:
                     adaptive_rho_interval=adaptive_rho_interval, check_termination=5)
         opts.update(settings)
         self._slotted = _Problem(f, self.rs_slots, opts)
-        # cycles without rattle-space rows (split_rattle False: the slotted problem for all, as
-        # before the split)
+        # cycles without rattle-space rows (split_rattle False: the slotted problem for all)
         self._plain = _Problem(f, 0, opts) if split_rattle and self.rs_slots else self._slotted
         self.m = self._slotted.m
         self._last: _Problem | None = None  # the problem solved in the previous cycle
@@ -188,6 +195,7 @@ class OsqpSolver:
         return self._slotted.prob
 
     def reset(self) -> None:
+        """Drop the warm start (the last answer and which problem solved it)."""
         self._prev = None
         self._last = None
 
@@ -214,6 +222,16 @@ class OsqpSolver:
         return lo, hi
 
     def solve(self, qp: QpData, time_budget_s: float | None = None) -> SolveResult:
+        """The cycle's answer: OSQP at U0's pattern, once more where the re-read p differs.
+
+        Args:
+            qp: the cycle's QP (MpcFormulation.qp).
+            time_budget_s: wall time, s, of all solves (OSQP's time_limit; None: no limit).
+
+        Returns:
+            U (n_u,) with u_0 clipped into its box, its pattern p (n_groups,) and status 'ok',
+            'budget' (the last ADMM iterate) or 'failed' (U0).
+        """
         t0 = time.perf_counter()
         pr = self._plain if qp.A_rs.shape[0] == 0 else self._slotted
         pr.update_slots(qp)

@@ -73,13 +73,23 @@ class RoadSettings:
 
     @property
     def n_states(self) -> int:
+        """Road-force states: 4 (w_n), or 8 (w_n, s_n) with rate_s > 0."""
         return 2 * N_ROAD if self.rate_s > 0 else N_ROAD
 
 
 def lq_tail_gain(sys0: StateSpace, w2: np.ndarray, wu2: float, ts: float,
                  r_scale: float = 1.0) -> np.ndarray:
-    """(4, n) gain K of Eq. T.1 (u_n = -K x) for the normalised system sys0 (outputs weighted
-    by w2, squared weights per output row; inputs by wu2 * r_scale), discretised at ts."""
+    """The gain K of Eq. T.1 (u_n = -K x) for the normalised system ``sys0``.
+
+    Args:
+        sys0: the normalised c_b = 0 system, n states, 4 inputs u / u_max.
+        w2: (n_outputs,) squared output weights, one per output row of sys0.
+        wu2: squared input weight (Weights.u ** 2), scaled by ``r_scale``.
+        ts: sampling time of the discretisation, s.
+
+    Returns:
+        (4, n) K.
+    """
     A, B = sys0.discretise(ts)
     C, D = sys0.C, sys0.D
     Q = C.T @ (w2[:, None] * C)
@@ -106,18 +116,27 @@ class PredictionModel:
         return getattr(self._model, name)
 
     def road_input(self) -> np.ndarray:
-        """(22, 4) B_w: relative-state derivative per newton of road force at each tyre."""
+        """(22, 4) B_w: relative-state derivative per N of road force at each tyre, FL FR RL RR."""
         m = self._model
         Bw = np.vstack([np.zeros((N_DOF, 4)),
                         np.linalg.solve(m.mass_matrix, gr_matrix(np.ones(4), m.geometry))])
         return m.transformation() @ Bw
 
     def road_outputs(self) -> np.ndarray:
-        """(21, 4) direct output terms per newton of road force (SI outputs)."""
+        """(21, 4) direct output terms per N of road force (SI outputs), FL FR RL RR."""
         Dr, _ = self._model.road_feedthrough(0.0)
         return Dr / self._model.k_pars[:4][None, :]
 
     def normalised(self, cb: float = 0.0) -> StateSpace:
+        """The design model's normalised system (Eq. 2.12) with the tail law and road states.
+
+        Args:
+            cb: passive-damper scale c_b; 1.0 with a tail gain gives the tail system
+                A - B K, C - D K.
+
+        Returns:
+            The system with states [x (22), w_n (4), s_n (4)] (road states only with ``road``).
+        """
         m = self._model
         if cb == 1.0 and self.tail_gain is not None:
             s0 = m.normalised(0.0)
@@ -146,8 +165,13 @@ class PredictionModel:
 
 
 def prediction_model(model: Any, settings: Any) -> Any:
-    """The model MpcFormulation condenses: ``model`` itself for the thesis's prediction
-    (tail 'passive', no road states), else a :class:`PredictionModel` (settings: MpcSettings)."""
+    """The model MpcFormulation condenses, for MpcSettings ``settings``.
+
+    Returns:
+        ``model`` itself for the thesis's prediction (tail 'passive', no road states) or when it
+        already is a PredictionModel, else a :class:`PredictionModel` with the LQ tail gain
+        (Eq. T.1) and the road states ``settings`` asks for.
+    """
     st = settings
     if isinstance(model, PredictionModel) or (st.tail == "passive" and st.road is None):
         return model
@@ -196,6 +220,7 @@ class RoadEstimator:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the previous state and command; estimates back to zero."""
         self._xa_prev: np.ndarray | None = None
         self._u_pp = np.zeros(4)
         self.w = np.zeros(N_ROAD)  # filtered estimate (normalised road force)
@@ -203,7 +228,15 @@ class RoadEstimator:
         self.w_raw = np.zeros(N_ROAD)  # last unfiltered fit (D.2)
 
     def update(self, x: np.ndarray, u_prev_n: np.ndarray) -> np.ndarray:
-        """(n_road,) road states at t_i (normalised) from the measured x_i; u_prev_n = u_{i-1}."""
+        """Eq. D.2: the road states at t_i from the measured state.
+
+        Args:
+            x: (22,) measured relative state x_i, SI.
+            u_prev_n: (4,) u_{i-1} / u_max, the command acting from t_{i-1} + tau_c.
+
+        Returns:
+            (n_road,) normalised road states at t_i: w (4,), then s (4,) 1/s with rate states.
+        """
         if self._xa_prev is not None:
             pred = self.A1 @ self._xa_prev + self.Bp @ self._u_pp + self.Bc @ u_prev_n
             self.w_raw = self.P @ (x - pred[:N_STATES])
@@ -217,7 +250,7 @@ class RoadEstimator:
         return np.concatenate([self.w + 0.5 * self.ts * self.s, self.s])
 
     def remember(self, x: np.ndarray, z: np.ndarray) -> None:
-        """Keep [x_i, z_i] (road part zeroed) for the next step's prediction."""
+        """Keep [x_i (22,), z_i (n_internal,)] (road part zeroed) for the next prediction."""
         xa = np.concatenate([x, z])
         xa[N_STATES:N_STATES + self.nr] = 0.0
         self._xa_prev = xa

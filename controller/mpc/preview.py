@@ -26,14 +26,22 @@ from controller.mpc.prediction import PredictionModel
 
 
 def preview_steps(settings: Any) -> int:
-    """Np: preview steps of MpcSettings (0 without preview), at most the output horizon."""
+    """Np: preview steps of MpcSettings ``settings`` (0 without preview), at most Ny."""
     if settings.preview_s <= 0:
         return 0
     return min(int(math.ceil(settings.preview_s / settings.ts - 1e-9)), settings.ny)
 
 
 def discretise_input(A: np.ndarray, E: np.ndarray, dt: float) -> np.ndarray:
-    """ZOH input matrix of (A, E) over dt: the integral of exp(A s) E over [0, dt]."""
+    """ZOH input matrix of (A, E) over ``dt`` (s): the integral of exp(A s) E over [0, dt].
+
+    Args:
+        A: (n, n) continuous system matrix.
+        E: (n, m) continuous input matrix.
+
+    Returns:
+        (n, m) the discrete input matrix.
+    """
     n, m = E.shape
     return StateSpace(A, E, np.zeros((0, n)), np.zeros((0, m)), ("x",) * n, ("w",) * m,
                       ()).discretise(dt)[1]
@@ -41,9 +49,19 @@ def discretise_input(A: np.ndarray, E: np.ndarray, dt: float) -> np.ndarray:
 
 def road_columns(model: Any, sys: StateSpace, iso: bool,
                  with_iso: Callable[[StateSpace], StateSpace]) -> tuple[np.ndarray, np.ndarray]:
-    """(E, D_r): the normalised road-force input of ``sys`` (the formulation's system before its
-    ISO filters; states [x (22), road states, lag states]) after the formulation appends the
-    ISO filters (``with_iso``, when ``iso``) or its two zero output rows."""
+    """(E, D_r): the normalised road-force input columns of the formulation's system.
+
+    Args:
+        model: DesignModel or PredictionModel of the formulation.
+        sys: the formulation's system before its ISO filters, n states
+            [x (22), road states, lag states].
+        iso: whether the formulation appends the ISO filters (MpcSettings.iso_filters).
+        with_iso: the function that appends them (augment.with_iso_filters).
+
+    Returns:
+        E (n', 4) and D_r (23, 4) per normalised road force (w / u_max, FL FR RL RR), n' = n
+        plus the ISO filter states when ``iso``, else n.
+    """
     pm = model if isinstance(model, PredictionModel) else PredictionModel(model)
     um, sy = pm.maxima.u, pm.maxima.outputs()
     n = sys.A.shape[0]

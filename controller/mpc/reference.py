@@ -1,10 +1,10 @@
 """Straightforward reference implementations of one MPC cycle (QP build and Algorithm 2).
 
-These are the first, plain-numpy versions of :meth:`MpcFormulation.qp` and
-:meth:`InteriorPointSolver.solve` (as of commit 21eff26), kept unchanged so that the optimised
-production code can be checked against them (tests/controller/test_ipm_reference.py: same U
-within 1e-9 relative) and so that ``truck-hil bench controller`` can time them in the same run
-as the baseline of the speed-up (solver ``mpc-ref``). The controller never uses them.
+Plain-numpy versions of :meth:`MpcFormulation.qp` (without road preview) and
+:meth:`InteriorPointSolver.solve`: the optimised production code is checked against them
+(tests/controller/test_ipm_reference.py: same U within 1e-9 relative), and
+``truck-hil bench controller`` times them in the same run as the baseline of the speed-up
+(solver ``mpc-ref``). The controller never uses them.
 
 Equation readings are those of controller/mpc/formulation.py and controller/mpc/ipm.py.
 """
@@ -25,7 +25,15 @@ from plant.state import DEFL_RATE
 
 def reference_qp(f: MpcFormulation, x: np.ndarray, u_prev_n: np.ndarray,
                  v_meas: np.ndarray | None = None, z: np.ndarray | None = None) -> QpData:
-    """One cycle's QP exactly as the original MpcFormulation.qp built it."""
+    """One cycle's QP built in plain numpy (no preview): the reference of MpcFormulation.qp.
+
+    Args:
+        f: the formulation whose precomputed matrices are used.
+        x: (22,) measured relative state, SI.
+        u_prev_n: (4,) previous command / u_max.
+        v_meas: (4,) measured damper velocity, m/s (None: the box at the predicted one only).
+        z: (n_internal,) the controller's internal states (None: zeros).
+    """
     st = f.settings
     x = np.asarray(x, dtype=float)
     if f.n_internal:
@@ -115,11 +123,12 @@ def _passive_emulation(f: MpcFormulation, x0: np.ndarray, box_lo: np.ndarray,
 
 
 class ReferenceInteriorPointSolver(InteriorPointSolver):
-    """Algorithm 2 as first written: A and b rebuilt with all_rows(), temporaries everywhere."""
+    """Algorithm 2 in plain numpy: A and b rebuilt with all_rows(), temporaries everywhere."""
 
     name = "ipm-reference"
 
     def solve(self, qp: QpData, time_budget_s: float | None = None) -> SolveResult:
+        """Algorithm 2 on ``qp``, as InteriorPointSolver.solve (``time_budget_s`` in s)."""
         t0 = time.perf_counter()
         deadline = None if time_budget_s is None else t0 + time_budget_s
         eta, mu = self.eta, self.mu
@@ -234,6 +243,7 @@ class ReferenceFormulation(MpcFormulation):
 
     def qp(self, x: np.ndarray, u_prev_n: np.ndarray, v_meas: np.ndarray | None = None,
            z: np.ndarray | None = None, road: np.ndarray | None = None) -> QpData:
+        """:func:`reference_qp` of x, u_prev_n, v_meas, z (ValueError for ``road``, preview)."""
         if road is not None or self.n_preview:
             raise ValueError("the reference QP build has no road preview (MpcSettings.preview_s)")
         return reference_qp(self, x, u_prev_n, v_meas, z)
@@ -241,8 +251,16 @@ class ReferenceFormulation(MpcFormulation):
 
 def reference_controller(params: TruckParams, design_params: TruckParams | None = None,
                          **kwargs) -> MpcController:
-    """MpcController (interior-point path) running the reference QP build and solver; named
-    ``mpc-ref``. kwargs as MpcController (settings, time_budget_s, ...)."""
+    """MpcController (interior-point path) running the reference QP build and solver.
+
+    Args:
+        params: the truck (plant) parameters.
+        design_params: the design model's truck (None: the loaded one).
+        **kwargs: as MpcController (settings, time_budget_s, ...).
+
+    Returns:
+        The controller, named ``mpc-ref``.
+    """
     ctrl = MpcController(params, design_params, solver="ipm", **kwargs)
     st = ctrl.settings
     ctrl.formulation = ReferenceFormulation(ctrl.formulation)

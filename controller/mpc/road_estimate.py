@@ -1,4 +1,4 @@
-"""A road estimate that takes the preview sensor's height noise out (issue 17, item 3b).
+"""A road estimate that takes the preview sensor's height noise out.
 
 The look-ahead sensor (plant/preview.py) sees each stretch of road two or three times (10 m
 range, 3.9 m travelled between its 5 profiles/s at 70 km/h), each point with 3 mm of white
@@ -81,16 +81,31 @@ class SmootherSettings:
 
 
 def random_walk_intensity(gd_n0: float, n0: float = N0) -> float:
-    """q (m^2/m) of Eq. R.2: the random walk with ISO 8608's w = 2 PSD of Gd(n0) (m^3) at
-    n0 (cycles/m)."""
+    """q of Eq. R.2: the random walk with ISO 8608's w = 2 PSD.
+
+    Args:
+        gd_n0: Gd(n0), the PSD at n0, m^3.
+        n0: the reference spatial frequency, cycles/m.
+
+    Returns:
+        q, m^2/m.
+    """
     return 2.0 * math.pi ** 2 * gd_n0 * n0 ** 2
 
 
 def smooth_heights(pos: np.ndarray, y: np.ndarray, s_lo: float, n_nodes: int, spacing: float,
                    q: float, sigma: float | np.ndarray) -> np.ndarray:
-    """MAP node heights (n_nodes, tracks) of Eq. R.4 from points at ``pos`` (m, (n,), inside
-    [s_lo, s_lo + (n_nodes - 1) spacing]) with heights ``y`` (n, tracks), m, and noise
-    ``sigma`` (m, scalar or (n,))."""
+    """MAP node heights of Eq. R.4 on nodes s_lo + k spacing (m), k = 0..n_nodes-1.
+
+    Args:
+        pos: (n,) m, the points' positions, inside [s_lo, s_lo + (n_nodes - 1) spacing].
+        y: (n, tracks) m, the points' heights.
+        q: random-walk intensity of Eq. R.2, m^2/m.
+        sigma: m, the points' noise, scalar or (n,).
+
+    Returns:
+        (n_nodes, tracks) m.
+    """
     x = (pos - s_lo) / spacing
     k = np.minimum(np.floor(x).astype(np.int64), n_nodes - 2)
     f = x - k
@@ -131,6 +146,7 @@ class SmoothedPreview(LookAheadPreview):
         self._own_pts: deque[tuple[float, np.ndarray]] = deque(maxlen=st.own_points)
 
     def reset(self) -> None:
+        """Clear the map, the kept profiles and the own points."""
         super().reset()
         self._kept.clear()
         self._own_pts.clear()
@@ -138,6 +154,11 @@ class SmoothedPreview(LookAheadPreview):
             self.own.reset()
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
+        """R (n_road_in,) of Eq. P.1 for the cycle of ``meas`` after taking its profile.
+
+        Returns:
+            The road forces over the preview, normalised by u_max (RoadMap.road_forces).
+        """
         self.map.advance(float(meas.t), float(meas.speed))
         self.take_profile(meas)
         if self.own is not None:
@@ -147,11 +168,18 @@ class SmoothedPreview(LookAheadPreview):
         return self._forces(meas, f)
 
     def add_profile(self, s0: float, ds: float, heights: np.ndarray) -> None:
-        """Keep the profile at odometer s0 (m) (heights (2, n) at s0 + j ds), drop those that no
-        longer reach the rear axle's road, solve Eq. R.4 over the kept ones and the own points
-        and write the nodes into the map. A profile with the same heights as a kept one is that
-        one re-dated (the daemon's wire dates one profile state by state): it replaces it, so
-        one measurement never counts twice."""
+        """Keep a profile, solve Eq. R.4 over the kept ones and write the nodes into the map.
+
+        Profiles that no longer reach the rear axle's road are dropped; the own points join the
+        solve. A profile with the same heights as a kept one is that one re-dated (the daemon's
+        wire dates one profile state by state): it replaces it, so one measurement never counts
+        twice.
+
+        Args:
+            s0: odometer at the profile's time, m.
+            ds: spacing of the profile's points, m.
+            heights: (2, n) m, left and right track at s0 + j ds.
+        """
         kept, own, st = self._kept, self._own_pts, self.smoother
         for i, p in enumerate(kept):
             if np.array_equal(p[2], heights):

@@ -53,6 +53,7 @@ class RoadMap:
         self.reset()
 
     def reset(self) -> None:
+        """Forget every height and the odometer (s = 0)."""
         self.h = np.full((2, self.n_cells), np.nan)
         self.count = np.zeros(self.n_cells)  # measurements fused into each cell (write)
         self.stamp = np.full(self.n_cells, -1, dtype=np.int64)  # absolute cell index held
@@ -62,7 +63,7 @@ class RoadMap:
         self._hist: deque[tuple[float, float]] = deque()
 
     def advance(self, t: float, speed: float) -> None:
-        """Odometer to time t (s) at speed (m/s), trapezoidal."""
+        """Odometer to time ``t`` (s) at ``speed`` (m/s), trapezoidal."""
         if self.t is not None and t > self.t:
             self.s += 0.5 * (self.v + speed) * (t - self.t)
         self.t, self.v = t, speed
@@ -72,9 +73,14 @@ class RoadMap:
             hist.popleft()
 
     def s_at(self, t: float) -> float | None:
-        """Odometer at an earlier time t: linear between the kept samples, extrapolated at the
-        current speed up to ``history_s`` before the oldest one (a profile dated before the
-        controller's first state); None if older still."""
+        """Odometer (m) at an earlier time ``t`` (s).
+
+        Linear between the kept samples, extrapolated at the current speed up to ``history_s``
+        before the oldest one (a profile dated before the controller's first state).
+
+        Returns:
+            s(t), m; None if t is older still.
+        """
         hist = self._hist
         if not hist or t < hist[0][0] - self.history_s:
             return None
@@ -87,10 +93,17 @@ class RoadMap:
         return float(np.interp(t, ts, ss))
 
     def write(self, s0: float, ds: float, heights: np.ndarray, fuse: bool = False) -> None:
-        """Heights (2, n) at s0 + j ds onto the cells they span (linear interpolation). With
-        ``fuse`` a cell that already holds this stretch of road keeps the mean of the last
+        """Write a profile onto the cells it spans (linear interpolation).
+
+        With ``fuse`` a cell that already holds this stretch of road keeps the mean of the last
         ``fuse_max`` measurements of it (independent height noise shrinks as 1/sqrt(count)),
-        else the new value replaces it."""
+        else the new value replaces it.
+
+        Args:
+            s0: odometer of the first point, m.
+            ds: spacing of the points, m.
+            heights: (2, n) m, left and right track at s0 + j ds.
+        """
         n = heights.shape[1]
         c0 = int(math.ceil(s0 / self.cell - 1e-9))  # cells on the profile's ends count
         c1 = int(math.floor((s0 + (n - 1) * ds) / self.cell + 1e-9))
@@ -111,7 +124,11 @@ class RoadMap:
         self.stamp[idx] = cells
 
     def heights(self, s: np.ndarray, track: np.ndarray) -> np.ndarray:
-        """Heights (m) at positions s (m) on the given tracks (same shape); NaN where unknown."""
+        """Heights (m) at positions ``s`` (m) on ``track`` (0 left, 1 right; same shape as s).
+
+        Returns:
+            Same shape as s; NaN where unknown.
+        """
         x = s / self.cell
         c = np.floor(x).astype(np.int64)
         frac = x - c
@@ -124,7 +141,19 @@ class RoadMap:
 
     def road_forces(self, meas: Measurement, f: MpcFormulation, offsets: np.ndarray,
                     k_t: np.ndarray, c_t: np.ndarray, slope_ds: float) -> np.ndarray:
-        """R (n_road_in,) of Eq. P.1 for the cycle of ``meas``, normalised by u_max."""
+        """R of Eq. P.1 for the cycle of ``meas`` from the map (module docstring).
+
+        Args:
+            f: the formulation (tau_c, Ts, Np, u_max).
+            offsets: (4,) m behind the front axle, FL FR RL RR.
+            k_t: (4,) tyre stiffness, N/m.
+            c_t: (4,) tyre damping, N s/m.
+            slope_ds: base of the road-rate difference quotient, m.
+
+        Returns:
+            (n_road_in,) = (4 (Np + 1),) road forces normalised by u_max, block 0 for
+            [t_i, t_i + tau_c], FL FR RL RR within a block.
+        """
         st = f.settings
         tau = np.concatenate([[0.5 * st.tau_c], st.tau_c + (np.arange(f.n_preview) + 0.5) * st.ts])
         v = self.v
@@ -169,6 +198,7 @@ class _MapPreview:
         self.k_t, self.c_t = m.k_pars[:4].copy(), m.b_pars(0.0)[:4].copy()
 
     def reset(self) -> None:
+        """Clear the map."""
         self.map.reset()
 
     def _forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
@@ -188,11 +218,13 @@ class LookAheadPreview(_MapPreview):
         self.too_old = 0  # profiles older than the odometer history (not written)
 
     def reset(self) -> None:
+        """Clear the map, the last profile and the counters."""
         super().reset()
         self._last = None
         self.profiles = self.too_old = 0
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
+        """R (n_road_in,) of Eq. P.1, normalised, for ``meas`` after taking its profile."""
         self.map.advance(float(meas.t), float(meas.speed))
         self.take_profile(meas)
         return self._forces(meas, f)
@@ -216,7 +248,7 @@ class LookAheadPreview(_MapPreview):
                 self.profiles += 1
 
     def add_profile(self, s0: float, ds: float, heights: np.ndarray) -> None:
-        """Write a new profile measured at odometer s0 (m): heights (2, n) at s0 + j ds."""
+        """Write a new profile measured at odometer ``s0`` (m): heights (2, n) m at s0 + j ds."""
         self.map.write(s0, ds, heights, fuse=self.fuse)
 
 
@@ -239,6 +271,7 @@ class WheelbasePreview(_MapPreview):
         self.reset()
 
     def reset(self) -> None:
+        """Clear the map, the previous state and command and the front estimate."""
         super().reset()
         self._xa_prev: np.ndarray | None = None
         self._u_pp = np.zeros(4)
@@ -246,14 +279,22 @@ class WheelbasePreview(_MapPreview):
         self.w_front = np.zeros(2)  # last estimate of the front road forces, N
 
     def road_forces(self, meas: Measurement, f: MpcFormulation) -> np.ndarray:
+        """R (n_road_in,) of Eq. P.1, normalised, for ``meas`` after its front estimate."""
         self.map.advance(float(meas.t), float(meas.speed))
         self.observe(meas, f)
         return self._forces(meas, f)
 
     def observe(self, meas: Measurement, f: MpcFormulation) -> tuple[float, np.ndarray] | None:
-        """This cycle's front road estimate, written into the map (its odometer already at
-        meas.t): (s_mid (m), heights (2,) m) at the middle of the last cycle, None without one
-        (the first state, a non-finite one)."""
+        """This cycle's front road estimate (Eq. D.2), written into the map.
+
+        Args:
+            meas: the cycle's measurement (the map's odometer already at meas.t).
+            f: the controller's formulation.
+
+        Returns:
+            (s_mid (m), heights (2,) m, left and right) at the middle of the last cycle; None
+            without one (the first state, a non-finite one).
+        """
         m, ctrl = self.map, self.ctrl
         x = np.asarray(meas.x, dtype=float)
         u_prev_n = ctrl._u_prev / f.u_max  # u_{i-1}

@@ -169,6 +169,7 @@ class TruckParams:
     source_file: str = ""
 
     def replace(self, **changes: Any) -> TruckParams:
+        """A copy with ``changes`` (field name -> new value) applied (dataclasses.replace)."""
         return dataclasses.replace(self, **changes)
 
     # -- statics (pure functions of the parameters) -------------------------------------------
@@ -253,7 +254,16 @@ def _section(path: str, name: str, cls: type, raw: Any) -> Any:
 
 
 def params_from_dict(raw: Any, path: str = "<dict>") -> TruckParams:
-    """Validate a parsed parameter mapping and build TruckParams (raises ParamsError)."""
+    """Validate a parsed parameter mapping and build TruckParams.
+
+    Args:
+        raw: the parsed YAML (every leaf {value, unit, source}).
+        path: the source's name in error messages.
+
+    Raises:
+        ParamsError: naming the file and the key (missing, unknown, wrong unit, unphysical or
+            inconsistent value).
+    """
     if not isinstance(raw, dict):
         raise ParamsError(f"{path}: top level must be a mapping")
     for key in ("name", "gravity", *_SECTIONS):
@@ -322,6 +332,13 @@ def _check_damper_coverage(path: str, p: TruckParams) -> None:
 
 
 def load_params(path: str | Path | None = None) -> TruckParams:
-    """Load a parameter YAML (default: the loaded tractor-semitrailer); raise ParamsError."""
+    """Load a truck parameter YAML file.
+
+    Args:
+        path: the file (default DEFAULT_PARAMS, the loaded tractor-semitrailer).
+
+    Raises:
+        ParamsError: the file is unreadable, not YAML or invalid.
+    """
     p = Path(path) if path is not None else DEFAULT_PARAMS
     return params_from_dict(read_yaml(p, ParamsError, "parameter file"), str(p))

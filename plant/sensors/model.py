@@ -78,9 +78,11 @@ class SensorModel:
 
     @classmethod
     def from_params(cls, sp: SensorParams) -> SensorModel:
+        """Per-channel arrays from the sensor groups of ``sp`` (hold: frames per own sample)."""
         specs: list[SensorSpec] = [getattr(sp, g) for g in _GROUP_OF]
 
         def arr(attr: str) -> np.ndarray:
+            """(N_CHANNELS,) SensorSpec attribute attr of every channel."""
             return np.array([getattr(s, attr) for s in specs], dtype=float)
 
         hold = np.array([int(round(1.0 / (s.sample_rate * sp.frame_period))) for s in specs])
@@ -110,6 +112,7 @@ class SignalRows:
 
     @classmethod
     def build(cls, plant: TruckPlant) -> SignalRows:
+        """The rows of ``plant``'s geometry at its damper points FL, FR, RL, RR."""
         p, bodies = plant.params, {b.name: b for b in plant.geo.bodies}
         rows, phi, arows, aphi = [], [], [], []
         for body, axle, ax, x_ax, roll, aroll in (
@@ -128,9 +131,19 @@ class SignalRows:
 
 def true_signals(plant: TruckPlant, s: np.ndarray, rows: np.ndarray,
                  signal_rows: SignalRows | None = None) -> np.ndarray:
-    """(n, N_CHANNELS) true sensor quantities (Eq. S.1, S.2) at plant states s (n, 46) and
-    excitation rows (n, N_ROW) (TruckPlant.excitation_rows). The damper force is the lag state
-    saturated at the current velocity, so no command is needed."""
+    """True sensor quantities (Eq. S.0-S.2) at plant states and excitation rows.
+
+    The damper force is the lag state saturated at the current velocity, so no command is needed.
+
+    Args:
+        plant: the plant the states belong to.
+        s: (n, 46) plant states.
+        rows: (n, N_ROW) excitation rows (TruckPlant.excitation_rows).
+        signal_rows: SignalRows.build(plant), if already built.
+
+    Returns:
+        (n, N_CHANNELS) in CHANNELS order and CHANNEL_UNITS.
+    """
     s = np.atleast_2d(np.asarray(s, dtype=float))
     rows = np.atleast_2d(np.asarray(rows, dtype=float))
     if s.shape[0] != rows.shape[0]:
@@ -155,7 +168,15 @@ def true_signals(plant: TruckPlant, s: np.ndarray, rows: np.ndarray,
 
 # -- the reading pipeline (pure functions) -----------------------------------------------------
 def lowpass_coefficients(tau: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(a, b0, b1) of Eq. S.3 for time constants tau (s) and sample step h (s)."""
+    """Coefficients of the first-order-hold low-pass, Eq. S.3.
+
+    Args:
+        tau: (m,) time constants, s.
+        h: sample step, s.
+
+    Returns:
+        (a, b0, b1), each (m,): s_{j+1} = a s_j + b0 x_j + b1 x_{j+1}.
+    """
     tau = np.asarray(tau, dtype=float)
     a = np.exp(-h / tau)
     c = tau * (1.0 - a) / h
@@ -163,7 +184,15 @@ def lowpass_coefficients(tau: np.ndarray, h: float) -> tuple[np.ndarray, np.ndar
 
 
 def lowpass(x: np.ndarray, tau: np.ndarray, h: float) -> np.ndarray:
-    """Eq. S.3 along axis 0 of x (n, m), starting at rest on x[0] (s_0 = x_0)."""
+    """Eq. S.3 along axis 0 of x, starting at rest on x[0] (s_0 = x_0).
+
+    Args:
+        x: (n, m) samples at step h, s.
+        tau: (m,) time constants, s.
+
+    Returns:
+        (n, m) filtered signal, x's units.
+    """
     x = np.asarray(x, dtype=float)
     a, b0, b1 = lowpass_coefficients(tau, h)
     y = np.empty_like(x)
@@ -174,19 +203,35 @@ def lowpass(x: np.ndarray, tau: np.ndarray, h: float) -> np.ndarray:
 
 
 def quantise(x: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """Round to the nearest multiple of step (Eq. S.4)."""
+    """Round x to the nearest multiple of step (Eq. S.4), in x's units."""
     return step * np.round(x / step)
 
 
 def draw_bias(model: SensorModel, rng: np.random.Generator) -> np.ndarray:
-    """(N_CHANNELS,) per-run biases, uniform in [-bias_max, bias_max] (Eq. S.4)."""
+    """Per-run biases, uniform in [-bias_max, bias_max] (Eq. S.4).
+
+    Args:
+        rng: the run's generator; the next N_CHANNELS uniforms are drawn.
+
+    Returns:
+        (N_CHANNELS,) biases, CHANNEL_UNITS.
+    """
     return rng.uniform(-1.0, 1.0, N_CHANNELS) * model.bias_max
 
 
 def finish(model: SensorModel, filtered: np.ndarray, bias: np.ndarray,
            normals: np.ndarray, k0: int = 0) -> np.ndarray:
-    """Readings (n, m) of frames k0 .. k0+n-1 from the filtered signal at those frames (Eq.
-    S.4; hold, Eq. S.5, within the block: k0 must be a multiple of every hold)."""
+    """Readings of frames k0 .. k0+n-1 (Eq. S.4; hold, Eq. S.5, within the block).
+
+    Args:
+        filtered: (n, N_CHANNELS) low-passed true signals at those frames.
+        bias: (N_CHANNELS,) per-run biases (draw_bias).
+        normals: (n, N_CHANNELS) standard normals of those frames.
+        k0: first frame; a multiple of every hold.
+
+    Returns:
+        (n, N_CHANNELS) readings, CHANNEL_UNITS.
+    """
     r = np.clip(quantise(filtered + bias + normals * model.noise_rms, model.resolution),
                 model.range_min, model.range_max)
     k = k0 + np.arange(r.shape[0])[:, None]
@@ -196,10 +241,15 @@ def finish(model: SensorModel, filtered: np.ndarray, bias: np.ndarray,
 
 def readings(model: SensorModel, t: np.ndarray, true: np.ndarray,
              seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Whole-run readings: (frame times (n,), readings (n, N_CHANNELS)).
+    """Whole-run readings at the frames t_k = k * frame_period inside t.
 
-    t: (N,) uniform plant grid from 0 whose step divides frame_period; true: (N, N_CHANNELS)
-    true signals there (true_signals). Frames at t_k = k * frame_period inside t.
+    Args:
+        t: (N,) uniform plant grid from 0 whose step divides frame_period, s.
+        true: (N, N_CHANNELS) true signals on t (true_signals).
+        seed: of the run's default_rng (biases, then the frames' normals).
+
+    Returns:
+        (frame times (n,) in s, readings (n, N_CHANNELS) in CHANNEL_UNITS).
     """
     t = np.asarray(t, dtype=float)
     h = float(t[1] - t[0])
@@ -229,7 +279,7 @@ class SensorStream:
         self.frame = 0
 
     def push(self, x: np.ndarray) -> None:
-        """Advance the low-pass (Eq. S.3) to a new true sample x (N_CHANNELS,)."""
+        """Advance the low-pass (Eq. S.3) to a new true sample x (N_CHANNELS,), CHANNEL_UNITS."""
         x = np.asarray(x, dtype=float)
         if self._s is None:
             self._s = x.copy()
@@ -238,7 +288,7 @@ class SensorStream:
         self._x = x.copy()
 
     def read(self) -> np.ndarray:
-        """Readings (N_CHANNELS,) of the next frame (Eq. S.4, S.5)."""
+        """Readings (N_CHANNELS,) of the next frame (Eq. S.4, S.5), CHANNEL_UNITS."""
         if self._s is None:
             raise RuntimeError("SensorStream.read before the first push")
         m = self.model

@@ -116,7 +116,15 @@ def _check_fields() -> None:
 
 
 def sensors_from_dict(raw: Any, path: str = "<dict>") -> SensorParams:
-    """Validate a parsed sensor mapping and build SensorParams (raises ParamsError)."""
+    """Validate a parsed sensor mapping and build SensorParams.
+
+    Args:
+        raw: the parsed YAML (every leaf {value, unit, source}).
+        path: the source's name in error messages.
+
+    Raises:
+        ParamsError: naming the file and the key.
+    """
     if not isinstance(raw, dict):
         raise ParamsError(f"{path}: top level must be a mapping")
     keys = ("name", "frame_period", *GROUPS)
@@ -133,7 +141,14 @@ def sensors_from_dict(raw: Any, path: str = "<dict>") -> SensorParams:
 
 
 def load_sensors(path: str | Path | None = None) -> SensorParams:
-    """Load a sensor parameter YAML (default plant/params/sensors.yaml); raise ParamsError."""
+    """Load a sensor parameter YAML file.
+
+    Args:
+        path: the file (default plant/params/sensors.yaml).
+
+    Raises:
+        ParamsError: the file is unreadable, not YAML or invalid.
+    """
     p = Path(path) if path is not None else DEFAULT_SENSORS
     return sensors_from_dict(read_yaml(p, ParamsError, "sensor file"), str(p))
 
