@@ -21,8 +21,13 @@ from collections.abc import Iterable, Iterator
 
 
 def solver_priority(loop_priority: int) -> int:
-    """The solver's SCHED_FIFO priority under a control loop at ``loop_priority`` (config
-    realtime.priority): one below it, so the loop preempts its own solver, and at least 1."""
+    """The solver's SCHED_FIFO priority under a control loop at ``loop_priority``.
+
+    One below it, so the loop preempts its own solver, and at least 1.
+
+    Args:
+        loop_priority: the loop's SCHED_FIFO priority, 1-99 (config realtime.priority).
+    """
     return max(loop_priority - 1, 1)
 
 
@@ -52,7 +57,11 @@ RESET_ON_FORK = getattr(os, "SCHED_RESET_ON_FORK", 0)
 
 
 def set_affinity(cpus: Iterable[int]) -> str | None:
-    """Pin the calling thread to ``cpus``; None when done, else why not (the error's text)."""
+    """Pin the calling thread to ``cpus`` (CPU numbers).
+
+    Returns:
+        None when done, else why not (the error's text).
+    """
     try:
         os.sched_setaffinity(0, set(cpus))
     except (OSError, ValueError) as exc:
@@ -69,9 +78,17 @@ def affinity() -> tuple[int, ...]:
 
 
 def set_fifo(priority: int, reset_on_fork: bool = False, tid: int = 0) -> str | None:
-    """The calling thread (or thread ``tid``, its native id) under SCHED_FIFO at ``priority``
-    (1-99); None when granted, else why not (the error's text). ``reset_on_fork``: a process
-    started from this thread begins at SCHED_OTHER instead of inheriting the priority."""
+    """Put the calling thread (or thread ``tid``) under SCHED_FIFO at ``priority``.
+
+    Args:
+        priority: 1-99.
+        reset_on_fork: a process started from this thread begins at SCHED_OTHER instead of
+            inheriting the priority.
+        tid: the thread's native id; 0: the calling thread.
+
+    Returns:
+        None when granted, else why not (the error's text).
+    """
     try:
         flags = RESET_ON_FORK if reset_on_fork else 0
         os.sched_setscheduler(tid, os.SCHED_FIFO | flags, os.sched_param(priority))
@@ -81,8 +98,13 @@ def set_fifo(priority: int, reset_on_fork: bool = False, tid: int = 0) -> str | 
 
 
 def normal_priority(tid: int = 0) -> None:
-    """Back to SCHED_OTHER if the calling thread (or thread ``tid``) runs at a real-time policy
-    (always permitted; nothing to do otherwise)."""
+    """Back to SCHED_OTHER if the calling thread (or thread ``tid``) runs at a real-time policy.
+
+    Always permitted; nothing to do otherwise.
+
+    Args:
+        tid: the thread's native id; 0: the calling thread.
+    """
     try:
         policy = os.sched_getscheduler(tid) & ~RESET_ON_FORK
         if policy in (os.SCHED_FIFO, os.SCHED_RR):
@@ -92,8 +114,15 @@ def normal_priority(tid: int = 0) -> None:
 
 
 def try_sched_fifo(priority: int, who: str | None = None) -> bool:
-    """:func:`set_fifo` for the calling process (its threads started later inherit it); True if
-    granted. Not permitted: False, with a warning on stderr naming ``who`` unless it is None."""
+    """:func:`set_fifo` for the calling process (its threads started later inherit it).
+
+    Args:
+        priority: 1-99.
+        who: names the caller in the warning on stderr when not permitted; None: no warning.
+
+    Returns:
+        True if granted.
+    """
     why = set_fifo(priority)
     if why is None:
         return True
@@ -105,10 +134,14 @@ def try_sched_fifo(priority: int, who: str | None = None) -> bool:
 
 @contextlib.contextmanager
 def sched_fifo_while(priority: int, who: str | None = None) -> Iterator[bool]:
-    """The calling thread at SCHED_FIFO ``priority`` for a ``with`` block (yields whether it
-    was granted, warning as :func:`try_sched_fifo` when not), then back to its old policy: a
-    process that goes on after the block (a test run, an interactive session) keeps no
-    real-time thread."""
+    """The calling thread at SCHED_FIFO ``priority`` for a ``with`` block, then its old policy.
+
+    A process that goes on after the block (a test run, an interactive session) keeps no
+    real-time thread. Not granted: warns as :func:`try_sched_fifo` with ``who``.
+
+    Yields:
+        Whether SCHED_FIFO was granted.
+    """
     try:
         old_policy = os.sched_getscheduler(0)
         old_param = os.sched_getparam(0)

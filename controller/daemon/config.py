@@ -43,6 +43,8 @@ def _f(default: Any, *, kind: str, lo: float | None = None, hi: float | None = N
 
 @dataclass(frozen=True)
 class BusConfig:
+    """Section ``bus``: the CAN bus (each field's ``doc`` says what it is)."""
+
     interface: str = _f("socketcan", kind="str", doc="python-can interface (socketcan, "
                         "virtual, pcan, kvaser, ...); never udp_multicast")
     channel: str = _f("vcan0", kind="str", doc="interface channel (vcan0, can0, PCAN_USBBUS1)")
@@ -62,6 +64,8 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class ControllerSection:
+    """Section ``controller``: the control law and where it runs."""
+
     name: str = _f("mpc", kind="str", doc="controller name of controller.registry")
     params: str | None = _f(None, kind="str", nullable=True,
                             doc="truck parameter YAML of the real truck (null: loaded truck); "
@@ -87,6 +91,8 @@ class ControllerSection:
 
 @dataclass(frozen=True)
 class TimingConfig:
+    """Section ``timing``: cycle, deadline and solver supervision (times in s)."""
+
     period: float = _f(0.005, kind="float", lo=1e-4, hi=1.0, doc="s, state period Ts")
     deadline: float = _f(0.004, kind="float", lo=1e-4, hi=1.0,
                          doc="s after the state's arrival by which the command is on the bus")
@@ -126,6 +132,8 @@ class TimingConfig:
 
 @dataclass(frozen=True)
 class WatchdogSection:
+    """Section ``watchdog``: the input watchdog and modes (controller/daemon/watchdog.py)."""
+
     late_after: float = _f(0.0075, kind="float", lo=1e-4, hi=10.0,
                            doc="s between states after which a state is late")
     state_timeout: float = _f(0.020, kind="float", lo=1e-3, hi=10.0,
@@ -138,6 +146,8 @@ class WatchdogSection:
 
 @dataclass(frozen=True)
 class PlausibilitySection:
+    """Section ``plausibility``: checks of a decoded state beyond the DBC ranges."""
+
     velocity_max: float = _f(3.0, kind="float", lo=0.01, hi=100.0, doc="m/s, |damper velocity|")
     speed_max: float = _f(40.0, kind="float", lo=0.1, hi=200.0, doc="m/s, vehicle speed")
     deflection_margin: float = _f(0.02, kind="float", lo=0.0, hi=1.0,
@@ -148,6 +158,8 @@ class PlausibilitySection:
 
 @dataclass(frozen=True)
 class SafetySection:
+    """Section ``safety``: the safety layer on every command (controller/daemon/safety.py)."""
+
     force_max: float | None = _f(None, kind="float", lo=1.0, hi=1e6, nullable=True,
                                  doc="N, |u| limit (null: dampers.f_max)")
     force_rate_max: float = _f(2.4e6, kind="float", lo=1.0, hi=1e12,
@@ -166,6 +178,8 @@ class SafetySection:
 
 @dataclass(frozen=True)
 class RealtimeSection:
+    """Section ``realtime``: scheduling, CPUs and garbage collection of the loop and solver."""
+
     sched_fifo: bool = _f(False, kind="bool", doc="run the loop at SCHED_FIFO (warn if denied)")
     priority: int = _f(50, kind="int", lo=1, hi=99, doc="SCHED_FIFO priority of the loop")
     cpu_affinity: tuple[int, ...] = _f((), kind="intlist", doc="CPUs of the loop ([] = all)")
@@ -182,6 +196,8 @@ class RealtimeSection:
 
 @dataclass(frozen=True)
 class ObservabilitySection:
+    """Section ``observability``: status frame, Prometheus endpoint, logs, summary."""
+
     status_period: float = _f(0.1, kind="float", lo=0.01, hi=10.0,
                               doc="s, controller status frame cadence (10 Hz)")
     metrics_host: str = _f("127.0.0.1", kind="str", doc="Prometheus endpoint address "
@@ -250,6 +266,8 @@ class TestingSection:
 
 @dataclass(frozen=True)
 class DaemonConfig:
+    """The validated configuration: one section each; ``source`` names the file (or defaults)."""
+
     bus: BusConfig = field(default_factory=BusConfig)
     controller: ControllerSection = field(default_factory=ControllerSection)
     timing: TimingConfig = field(default_factory=TimingConfig)
@@ -312,7 +330,15 @@ def _value(where: str, raw: Any, meta: dict[str, Any]) -> Any:
 
 
 def config_from_dict(raw: Any, source: str = "<dict>") -> DaemonConfig:
-    """Validate a parsed mapping (None = all defaults) and build the config."""
+    """Validate a parsed mapping of sections and build the config.
+
+    Args:
+        raw: {section: {key: value}}; None: all defaults.
+        source: where ``raw`` comes from, for the error messages (the file).
+
+    Raises:
+        ConfigError: an unknown section or key, a wrong type or value, or a failed cross-check.
+    """
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
@@ -457,9 +483,14 @@ def _check_force_grid(source: str, force_max: float, dbc_path: str | None) -> No
 
 
 def resolved_executor(cfg: DaemonConfig) -> str:
-    """'thread', 'process' or 'inline' for ``controller.executor`` (auto: a solver thread only
-    for the registry's THREAD_SAFE_CONTROLLERS, never for a test factory or a GIL-holding
-    injection; inline only when asked for)."""
+    """The executor ``controller.executor`` resolves to.
+
+    auto: a solver thread only for THREAD_SAFE_CONTROLLERS, never for a test factory or a
+    GIL-holding injection; inline only when asked for.
+
+    Returns:
+        'thread', 'process' or 'inline'.
+    """
     e = cfg.controller.executor
     if e != "auto":
         return e
@@ -470,7 +501,15 @@ def resolved_executor(cfg: DaemonConfig) -> str:
 
 def load_config(path: str | Path | None, overrides: dict[str, dict[str, Any]] | None = None
                 ) -> DaemonConfig:
-    """Read and validate a YAML config (None: defaults); ``overrides`` win over the file."""
+    """Read and validate a YAML config.
+
+    Args:
+        path: the YAML file; None: the defaults.
+        overrides: {section: {key: value}} (the command line's), winning over the file.
+
+    Raises:
+        ConfigError: naming the file and the dotted key.
+    """
     raw: dict[str, Any] = {}
     source = "<defaults>"
     if path is not None:
@@ -486,7 +525,11 @@ def load_config(path: str | Path | None, overrides: dict[str, dict[str, Any]] | 
 
 
 def documented_keys() -> dict[str, str]:
-    """Every dotted key with its doc string (used to check the example file and the docs)."""
+    """Every dotted key with its doc string (used to check the example file and the docs).
+
+    Returns:
+        {"section.key": doc}.
+    """
     out = {}
     for name, cls in SECTIONS.items():
         for f in fields(cls):

@@ -21,6 +21,7 @@ EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_BUS, EXIT_WORKER = 0, 1, 2, 3, 4
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add the daemon's command-line options to ``p`` (most override one config key)."""
     p.add_argument("--config", help="daemon YAML (see controller/controller.example.yaml)")
     p.add_argument("--interface", help="override bus.interface (socketcan, virtual, ...)")
     p.add_argument("--channel", help="override bus.channel (vcan0, can0, ...)")
@@ -46,6 +47,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, dict]:
     o: dict[str, dict] = {}
 
     def put(sec: str, key: str, val) -> None:
+        """Override ``sec``.``key`` with ``val`` unless it is None (option not given)."""
         if val is not None:
             o.setdefault(sec, {})[key] = val
 
@@ -70,6 +72,11 @@ def _err(msg: str) -> None:
 
 
 def worker_spec(cfg):
+    """The solver's WorkerSpec from the daemon's DaemonConfig ``cfg``.
+
+    Under realtime.sched_fifo the solver's SCHED_FIFO priority is one below the loop's
+    (controller.realtime.solver_priority), else None.
+    """
     from controller.daemon.worker import Injection, WorkerSpec
     from controller.realtime import solver_priority
 
@@ -91,7 +98,12 @@ def timing_mismatch(cfg, info: dict) -> str:
 
     Time-triggered actuation (docs/daemon.md): the plant applies command n at
     t_n + timing.actuation_delay; a model-based controller must predict over that same delay
-    (thesis Eq. 3.1, tau_c) and sample at timing.period (Ts)."""
+    (thesis Eq. 3.1, tau_c) and sample at timing.period (Ts).
+
+    Args:
+        cfg: the daemon's DaemonConfig.
+        info: the controller's design timing (Worker.controller_info: ts, tau_c in s).
+    """
     t = cfg.timing
     for key, name, value in (("tau_c", "timing.actuation_delay", t.actuation_delay),
                              ("ts", "timing.period", t.period)):
@@ -103,6 +115,11 @@ def timing_mismatch(cfg, info: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the daemon with the parsed options ``args`` (:func:`add_arguments`) until it stops.
+
+    Returns:
+        The exit code (module docstring).
+    """
     from controller.daemon.config import ConfigError, load_config
 
     try:
@@ -135,8 +152,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def make_wire(cfg, params):
-    """The daemon's Wire: the TruckState frames (estimation.estimator none) or the sensor
-    frames through the estimator (kalman). ValueError/OSError name the config key."""
+    """The daemon's Wire: TruckState frames, or sensor frames through the estimator.
+
+    estimation.estimator none: the TruckState frames; kalman: the sensor frames through the
+    estimator (SensorWire).
+
+    Args:
+        cfg: the daemon's DaemonConfig.
+        params: the truck (controller.params) the estimator's design model is built on.
+
+    Raises:
+        ValueError, OSError: naming the config key.
+    """
     from controller.daemon.wire import DbcWire
 
     if cfg.estimation.estimator == "none":
@@ -236,6 +263,7 @@ def _run_with_bus(cfg, params, wire, log, bus) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` (None: sys.argv[1:]) and run the daemon; returns the exit code."""
     p = argparse.ArgumentParser(prog="python -m controller",
                                 description="Semi-active suspension controller daemon (CAN).")
     add_arguments(p)

@@ -33,6 +33,7 @@ class Histogram:
         self.n = 0
 
     def observe(self, x: float) -> None:
+        """Count one sample ``x``, s (the unit of BUCKETS)."""
         self.counts[bisect.bisect_left(BUCKETS, x)] += 1
         self.sum += x
         self.n += 1
@@ -57,6 +58,13 @@ class Worst:
         self.floor = -math.inf
 
     def offer(self, value: float, seq64: int, t: float) -> None:
+        """Keep ``value`` if it is the largest of its episode and among the ``k`` largest.
+
+        Args:
+            value: the duration, s.
+            seq64: the state's unwrapped sequence number.
+            t: when, loop time s (CLOCK_MONOTONIC).
+        """
         if value <= self.floor:
             return
         for i, (v, w, _) in enumerate(self.items):
@@ -75,8 +83,15 @@ class Worst:
             self.floor = self.items[-1][0]
 
     def summary(self, wall_offset: float | None = None) -> list[dict[str, float | int]]:
-        """Largest first: ``ms``, ``wall`` (s since the epoch: loop time + ``wall_offset``,
-        by default time.time() - time.monotonic() now), ``seq64``."""
+        """The kept episodes, largest first.
+
+        Args:
+            wall_offset: s from loop time to wall time; None: time.time() - time.monotonic()
+                now.
+
+        Returns:
+            One {"ms": value ms, "wall": s since the epoch, "seq64"} dict per episode.
+        """
         off = time.time() - time.monotonic() if wall_offset is None else wall_offset
         return [{"ms": round(v * 1e3, 3), "wall": round(w + off, 4), "seq64": q}
                 for v, w, q in sorted(self.items, reverse=True)]
@@ -90,9 +105,14 @@ STAT_KEYS = ("n", *(k for k, _ in PERCENTILES), "max")
 
 def percentile_stats(values: Sequence[float] | np.ndarray,
                      scale: float = 1.0) -> dict[str, float | int | None]:
-    """{n, p50, p99, p999, max} of the finite ``values``, each times ``scale`` (None when
-    empty): the one percentile computation (``hil.stats.percentiles``; :func:`percentiles`
-    puts the daemon's keys on it)."""
+    """Percentiles and maximum of the finite ``values``, each times ``scale``.
+
+    The one percentile computation (``hil.stats.percentiles``; :func:`percentiles` puts the
+    daemon's keys on it).
+
+    Returns:
+        {n, p50, p99, p999, max}; all but n None when no value is finite.
+    """
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     out: dict[str, float | int | None] = {"n": int(v.size)}
@@ -103,9 +123,14 @@ def percentile_stats(values: Sequence[float] | np.ndarray,
 
 
 def percentiles(x: np.ndarray) -> dict[str, float]:
-    """The daemon's schema of :func:`percentile_stats` (a JSON contract: the summary, the
-    benches): {n, p50_ms, p99_ms, p999_ms, max_ms} of seconds-valued samples (NaN dropped);
-    empty -> {"n": 0}."""
+    """The daemon's schema of :func:`percentile_stats` (a JSON contract: the summary, the benches).
+
+    Args:
+        x: samples, s (NaN dropped).
+
+    Returns:
+        {n, p50_ms, p99_ms, p999_ms, max_ms}, ms; {"n": 0} when empty.
+    """
     stats = percentile_stats(x, 1e3)
     return {k if k == "n" else f"{k}_ms": v for k, v in stats.items() if v is not None}
 
@@ -162,6 +187,7 @@ class Stats:
         self.worst_period = Worst()  # between consecutive commands
 
     def summary(self) -> dict:
+        """The exit summary (``--summary-json``): counts, timing percentiles in ms, worst cycles."""
         return {
             "states": self.states,
             "commands": dict(self.commands),
@@ -202,8 +228,9 @@ class Stats:
 
 
 def format_summary(s: dict) -> str:
-    """Human-readable exit summary."""
+    """Human-readable exit summary of ``s``, a :meth:`Stats.summary` dict."""
     def line(name: str, d: dict) -> str:
+        """The timing line ``name`` of ``d``, a :func:`percentiles` dict (ms)."""
         if not d.get("n"):
             return f"  {name:<10} (no samples)"
         return (f"  {name:<10} p50 {d['p50_ms']:7.3f}  p99 {d['p99_ms']:7.3f}  "
@@ -246,7 +273,11 @@ PREVIEW_IGNORED = ("bad_frame", "partial", "bad_header", "internal_error")  # wi
 
 
 def preview_line(p: dict) -> list[str]:
-    """The summary's road preview line ([] when no preview frame ever arrived)."""
+    """The summary's road preview line ([] when no preview frame ever arrived).
+
+    Args:
+        p: the summary's ``preview`` counts (DbcWire.preview_counts).
+    """
     if not any(p.values()):
         return []
     ignored = ", ".join(f"{k}={p.get(k, 0)}" for k in PREVIEW_IGNORED)
@@ -261,6 +292,7 @@ class StatsCollector:
         self.stats = stats
 
     def collect(self):
+        """Yield the metric families of the stats now (prometheus_client calls it per scrape)."""
         from prometheus_client.core import (
             CounterMetricFamily,
             GaugeMetricFamily,
@@ -351,7 +383,11 @@ class StatsCollector:
 
 
 def start_http(stats: Stats, host: str, port: int):
-    """Serve /metrics on host:port (loopback) from a daemon thread; returns the server."""
+    """Serve /metrics on ``host``:``port`` (loopback) from a daemon thread.
+
+    Returns:
+        What prometheus_client's start_http_server returns: (server, thread).
+    """
     from prometheus_client import CollectorRegistry, start_http_server
 
     registry = CollectorRegistry(auto_describe=False)

@@ -24,7 +24,14 @@ from dataclasses import dataclass
 
 
 def socket_address(value: str) -> str | bytes:
-    """The ``sendto`` address for a ``$NOTIFY_SOCKET`` value (``@name`` = abstract socket)."""
+    """The ``sendto`` address for a ``$NOTIFY_SOCKET`` value.
+
+    Returns:
+        The path (str) of an absolute ``/path``; ``\\0name`` (bytes) of an abstract ``@name``.
+
+    Raises:
+        ValueError: empty, or neither an absolute path nor ``@name`` (e.g. a vsock address).
+    """
     if not value:
         raise ValueError("NOTIFY_SOCKET is empty")
     if value.startswith("@"):
@@ -38,11 +45,20 @@ def socket_address(value: str) -> str | bytes:
 
 
 def watchdog_interval(env: Mapping[str, str] | None = None, pid: int | None = None) -> float | None:
-    """The watchdog timeout in seconds from ``$WATCHDOG_USEC``, or None when disabled.
+    """The watchdog timeout from ``$WATCHDOG_USEC``, or None when disabled.
 
     As ``sd_watchdog_enabled(3)``: disabled when unset, or when ``$WATCHDOG_PID`` is set and names
     another process. The service must ping at least every half of it (``interval / 2``).
-    Raises ValueError naming the variable for a malformed or non-positive value.
+
+    Args:
+        env: the environment; None: os.environ.
+        pid: this process's id; None: os.getpid().
+
+    Returns:
+        s; None when disabled.
+
+    Raises:
+        ValueError: naming the variable, for a malformed or non-positive value.
     """
     env = os.environ if env is None else env
     raw = env.get("WATCHDOG_USEC")
@@ -88,7 +104,15 @@ class Notifier:
     def notify(self, *assignments: str, **fields: str | int) -> bool:
         """Send ``KEY=VALUE`` lines (``notify("READY=1")`` or ``notify(STATUS="ok")``).
 
-        Returns True if the datagram was sent, False when disabled or on a send error.
+        Args:
+            assignments: ``KEY=VALUE`` strings.
+            fields: KEY=value, the same as the string ``KEY=value``.
+
+        Returns:
+            True if the datagram was sent, False when disabled or on a send error.
+
+        Raises:
+            ValueError: an assignment is not ``KEY=VALUE``.
         """
         if self._target is None:
             return False
@@ -111,7 +135,10 @@ class Notifier:
         return True
 
     def ready(self, status: str | None = None) -> bool:
-        """``READY=1`` (and ``STATUS=`` if given): start-up finished, bus open, loop running."""
+        """``READY=1`` and ``MAINPID`` (and ``STATUS=status`` if given): start-up finished.
+
+        Sent once the bus is open and the loop running.
+        """
         extra = {"STATUS": status} if status is not None else {}
         return self.notify("READY=1", f"MAINPID={os.getpid()}", **extra)
 
@@ -124,7 +151,7 @@ class Notifier:
         return self.notify(f"STATUS={text.splitlines()[0] if text else ''}")
 
     def stopping(self, status: str | None = None) -> bool:
-        """``STOPPING=1``: clean shutdown started."""
+        """``STOPPING=1`` (and ``STATUS=status`` if given): clean shutdown started."""
         extra = {"STATUS": status} if status is not None else {}
         return self.notify("STOPPING=1", **extra)
 
@@ -155,6 +182,7 @@ class WatchdogPinger:
 
     @property
     def enabled(self) -> bool:
+        """True when there is a ping period and a notify socket."""
         return self.period is not None and self.notifier.enabled
 
     def tick(self, now: float) -> bool:

@@ -35,6 +35,8 @@ from plant.state import DEFL, DEFL_RATE, Measurement
 
 
 class Mode(IntEnum):
+    """The daemon's mode (module docstring; the truckhil_mode gauge)."""
+
     INIT = 0
     ACTIVE = 1
     DEGRADED = 2
@@ -111,6 +113,7 @@ class InputWatchdog:
 
     @property
     def active_allowed(self) -> bool:
+        """Whether the controller's commands may be sent (mode ACTIVE)."""
         return self.mode == Mode.ACTIVE
 
     def _set(self, mode: Mode) -> None:
@@ -130,14 +133,29 @@ class InputWatchdog:
         self.last_invalid_t = t if self.last_invalid_t is None else max(self.last_invalid_t, t)
 
     def on_frame_fault(self, t: float, kind: str) -> Mode:
-        """A bad state frame (CRC, length, source, range, stale counter, lost frames, an
-        incomplete cycle) at time t."""
+        """A bad state frame at ``t``: degrade.
+
+        Args:
+            t: monotonic s.
+            kind: the fault kind (CRC, length, source, range, stale counter, lost frames, an
+                incomplete cycle: INPUT_FAULTS).
+
+        Returns:
+            The mode now.
+        """
         self._degrade([kind])
         self._invalid(t)
         return self.mode
 
     def on_own_id(self, t: float, detail: str = "") -> Mode:
-        """Our command id arrived from another sender: latch FAULT."""
+        """Our command id arrived from another sender: latch FAULT.
+
+        Args:
+            detail: why, kept in ``fault_reason`` (empty: a generic text).
+
+        Returns:
+            Mode.FAULT.
+        """
         self.faults["own_id"] += 1
         self.fault_reason = detail or "own command id from another sender"
         self._set(Mode.FAULT)
@@ -145,12 +163,20 @@ class InputWatchdog:
 
     def on_state(self, t: float, seq: int,
                  faults: list[str] | tuple[str, ...] = ()) -> tuple[Mode, bool]:
-        """A complete state with sequence ``seq`` arrived at t; ``faults`` are the receiver's and
-        the plausibility checks' findings on its content (empty = valid content).
+        """A complete state arrived.
 
-        Returns (mode to answer it in, whether to answer it at all). A state is answered when
-        its content is valid and it is not a repetition: a repeated state is never answered
-        (its command would duplicate one already sent) and does not count as fresh input.
+        A state is answered when its content is valid and it is not a repetition: a repeated
+        state is never answered (its command would duplicate one already sent) and does not
+        count as fresh input.
+
+        Args:
+            t: its arrival, monotonic s.
+            seq: its wire sequence number (wraps at ``cfg.seq_modulus``).
+            faults: the receiver's and the plausibility checks' findings on its content
+                (empty: valid content).
+
+        Returns:
+            (mode to answer it in, whether to answer it at all).
         """
         kinds = list(faults)
         content_ok = not kinds
@@ -184,13 +210,22 @@ class InputWatchdog:
         return self.mode, True
 
     def on_skipped(self, t: float, seq: int) -> Mode:
-        """A clean state the loop skipped (not solved; at most answered by the passive
-        fallback) because it picked it up too late (stale) or already held a newer one
-        (superseded). Counted as STALE; it keeps the sequence and
-        arrival continuity (so the next state is not a gap) and it is valid input (its arrival
-        refreshes ``last_valid_t``): a skip does not degrade the daemon, it is the daemon's
-        lag, not bad input. FAILSAFE still follows when the newest state known, answered or
-        skipped, arrived more than ``state_timeout`` ago (after a long stall of the loop)."""
+        """A clean state the loop skipped: picked up too late (stale) or superseded.
+
+        Not solved; at most answered by the passive fallback. Counted as STALE; it keeps the
+        sequence and arrival continuity (so the next state is not a gap) and it is valid input
+        (its arrival refreshes ``last_valid_t``): a skip does not degrade the daemon, it is the
+        daemon's lag, not bad input. FAILSAFE still follows when the newest state known,
+        answered or skipped, arrived more than ``state_timeout`` ago (after a long stall of the
+        loop).
+
+        Args:
+            t: its arrival, monotonic s.
+            seq: its wire sequence number.
+
+        Returns:
+            The mode now.
+        """
         self.faults[STALE] += 1
         kinds = []
         if self.last_seq is not None:
@@ -211,16 +246,26 @@ class InputWatchdog:
         return self.mode
 
     def failsafe_cause(self, t: float) -> str:
-        """Why FAILSAFE at t (no valid state for ``state_timeout``): INVALID_INPUT when state
-        input that was not valid (a rejected state frame, a state with bad content, a repeated
-        state) arrived within ``state_timeout`` before t, else NO_INPUT."""
+        """Why FAILSAFE at ``t``, monotonic s (no valid state for ``state_timeout``).
+
+        Returns:
+            INVALID_INPUT when state input that was not valid (a rejected state frame, a state
+            with bad content, a repeated state) arrived within ``state_timeout`` before ``t``,
+            else NO_INPUT.
+        """
         bad = self.last_invalid_t
         if bad is None or t - bad > self.cfg.state_timeout:
             return NO_INPUT
         return INVALID_INPUT
 
     def tick(self, t: float) -> Mode:
-        """Timeout check: no valid state for ``state_timeout`` -> FAILSAFE (not from FAULT)."""
+        """Timeout check at ``t``, monotonic s: no valid state for ``state_timeout`` -> FAILSAFE.
+
+        Never from FAULT.
+
+        Returns:
+            The mode now.
+        """
         ref = self.last_valid_t if self.last_valid_t is not None else self.t0
         if self.mode != Mode.FAULT and t - ref > self.cfg.state_timeout:
             if self.mode != Mode.FAILSAFE:
@@ -244,8 +289,18 @@ class PlausibilityLimits:
 
 def plausibility_faults(meas: Measurement, prev: Measurement | None,
                         lim: PlausibilityLimits) -> list[str]:
-    """OUT_OF_RANGE / INCONSISTENT for a decoded state (``prev``: the previous valid state with
-    seq - 1, or None). Trapezoidal check: y_n - y_{n-1} ~ (v_n + v_{n-1}) / 2 * Ts."""
+    """The range and consistency faults of a decoded state.
+
+    Trapezoidal consistency check: y_n - y_{n-1} ~ (v_n + v_{n-1}) / 2 * Ts.
+
+    Args:
+        meas: the state; ``x`` (22,) SI, ``speed`` m/s.
+        prev: the previous valid state, with seq - 1; None: no consistency check.
+        lim: the bounds.
+
+    Returns:
+        [OUT_OF_RANGE], [INCONSISTENT] or [] (plausible).
+    """
     x = np.asarray(meas.x, dtype=float)
     if x.shape != (22,) or not np.isfinite(x).all() or not math.isfinite(meas.speed):
         return [OUT_OF_RANGE]

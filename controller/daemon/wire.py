@@ -64,6 +64,8 @@ class FrameEvent:
 
 @dataclass
 class ControllerStatus:
+    """The content of a ControllerStatus frame (every observability.status_period)."""
+
     mode: CommandMode
     solve_time: float  # s, last solve
     solve_time_max: float  # s, max since the previous status frame
@@ -76,6 +78,8 @@ class ControllerStatus:
 
 
 class Wire(Protocol):
+    """What the loop uses of a wire codec (:class:`DbcWire`; tests: any object alike)."""
+
     command_id: int
     command_dlc: int
     status_id: int
@@ -84,19 +88,37 @@ class Wire(Protocol):
     seq_modulus: int
     force_resolution: float  # N, DBC scaling of the force signals
 
-    def quantize_forces(self, forces: np.ndarray) -> np.ndarray: ...
+    def quantize_forces(self, forces: np.ndarray) -> np.ndarray:
+        """What the receiver decodes from ``forces`` (4,) N, FL FR RL RR: (4,) N on the DBC grid."""
+        ...
 
     def encode_command(self, forces: np.ndarray, mode: CommandMode, seq: int,
-                       counter: int | None = None) -> can.Message: ...
+                       counter: int | None = None) -> can.Message:
+        """The DamperCommand frame of ``forces`` (4,) N, FL FR RL RR, answering state ``seq``.
 
-    def encode_status(self, status: ControllerStatus) -> can.Message: ...
+        Args:
+            counter: None: the next E2E alive counter; an int: re-encode with that counter.
+        """
+        ...
 
-    def feed(self, msg: can.Message, t_mono: float) -> list[StateEvent | FrameEvent]: ...
+    def encode_status(self, status: ControllerStatus) -> can.Message:
+        """The ControllerStatus frame of ``status``."""
+        ...
 
-    def poll(self, t_mono: float) -> list[StateEvent | FrameEvent]: ...
+    def feed(self, msg: can.Message, t_mono: float) -> list[StateEvent | FrameEvent]:
+        """One received frame ``msg`` in, read at monotonic ``t_mono`` s; its events out."""
+        ...
+
+    def poll(self, t_mono: float) -> list[StateEvent | FrameEvent]:
+        """Events due at monotonic ``t_mono`` s without a frame (the loop polls every pass)."""
+        ...
 
     def set_max_spread(self, seconds: float) -> None:
-        """Widest spread (s, bus time) of one state cycle's frames that still assembles."""
+        """Set the widest spread of one state cycle's frames that still assembles.
+
+        Args:
+            seconds: s of bus time, > 0.
+        """
 
 
 class FrameAge:
@@ -124,6 +146,15 @@ class FrameAge:
         self._win_end = -math.inf
 
     def age(self, ts: float, t_mono: float) -> float:
+        """The age of a frame read now.
+
+        Args:
+            ts: its bus timestamp, s (0: none; the age is then 0).
+            t_mono: monotonic s now.
+
+        Returns:
+            s, >= 0.
+        """
         if not ts:
             return 0.0
         d = self._wall() - ts
@@ -240,8 +271,17 @@ class DbcWire:
         self._logged: collections.Counter[str] = collections.Counter()
 
     def codec_round_trip(self, forces: np.ndarray) -> np.ndarray:
-        """The codec's encode -> decode round trip (forces clipped into the DBC range first;
-        the safety layer's force limit is below it). About 45 us per call."""
+        """The codec's encode -> decode round trip, about 45 us per call.
+
+        The forces are clipped into the DBC range first (the safety layer's force limit is
+        below it).
+
+        Args:
+            forces: (4,) N, FL FR RL RR.
+
+        Returns:
+            (4,) N as the receiver decodes them.
+        """
         f = np.clip(np.asarray(forces, dtype=float), self._f_lo, self._f_hi)
         return self.codec.quantize_command(self._DamperCommand(seq=0, forces=f)).forces
 
@@ -263,29 +303,51 @@ class DbcWire:
         return all(np.array_equal(self._fast(p), self.codec_round_trip(p)) for p in probes)
 
     def receive_filters(self) -> list[dict]:
-        """python-can ``can_filters`` admitting the input group's PGNs (the five TruckState
-        frames, or SensorWire's sensor frames), the DamperCommand PGN and the four RoadPreview
-        PGNs from any priority and source address (J1939: match EDP, DP, PF, PS)."""
+        """python-can ``can_filters`` for the frames the daemon reads.
+
+        They admit the input group's PGNs (the five TruckState frames, or SensorWire's sensor
+        frames), the DamperCommand PGN and the four RoadPreview PGNs from any priority and
+        source address (J1939: match EDP, DP, PF, PS).
+
+        Returns:
+            One {"can_id", "can_mask", "extended"} dict per PGN.
+        """
         names = [*self._input_messages, self._dbm.COMMAND_MESSAGE,
                  *self._dbm.PREVIEW_MESSAGES]
         return [{"can_id": (self.codec.layouts[n].pgn << 8), "can_mask": 0x03FFFF00,
                  "extended": True} for n in names]
 
     def quantize_forces(self, forces: np.ndarray) -> np.ndarray:
-        """What the receiver decodes from these forces (the DBC encode -> decode round trip):
-        the verified numpy form of the DBC scaling (about 3 us), else the codec itself."""
+        """What the receiver decodes from these forces (the DBC encode -> decode round trip).
+
+        The verified numpy form of the DBC scaling (about 3 us), else the codec itself.
+
+        Args:
+            forces: (4,) N, FL FR RL RR.
+
+        Returns:
+            (4,) N, clipped into the DBC range and on its force grid.
+        """
         return self._fast(forces) if self.fast_quantize else self.codec_round_trip(forces)
 
     def encode_command(self, forces: np.ndarray, mode: CommandMode, seq: int,
                        counter: int | None = None) -> can.Message:
-        """The DamperCommand frame. ``counter`` None: the next E2E alive counter; an int:
-        re-encode with that counter (the loop replaces a pre-encoded fallback by the answer
-        without advancing the counter, so the receiver sees +1 per transmitted frame)."""
+        """The DamperCommand frame.
+
+        Args:
+            forces: (4,) N, FL FR RL RR.
+            mode: the command's mode.
+            seq: the wire sequence number of the state it answers.
+            counter: None: the next E2E alive counter; an int: re-encode with that counter
+                (the loop replaces a pre-encoded fallback by the answer without advancing the
+                counter, so the receiver sees +1 per transmitted frame).
+        """
         return self.codec.encode_command(self._DamperCommand(
             seq=int(seq), forces=np.asarray(forces, dtype=float), mode=self._DbcMode(int(mode))),
             counter)
 
     def encode_status(self, s: ControllerStatus) -> can.Message:
+        """The ControllerStatus frame of ``s``."""
         return self.codec.encode_controller_status(self._DbcStatus(
             mode=self._DbcMode(int(s.mode)), solve_time=s.solve_time,
             solve_time_max=s.solve_time_max, deadline_misses=s.deadline_misses,
@@ -298,16 +360,32 @@ class DbcWire:
         return t_mono - self.frame_age.age(float(msg.timestamp or 0.0), t_mono)
 
     def set_max_spread(self, seconds: float) -> None:
-        """Widest spread of one cycle's frames (the input receiver's max_spread)."""
+        """Set the widest spread of one cycle's frames (the input receiver's max_spread).
+
+        Args:
+            seconds: s of bus time, > 0.
+
+        Raises:
+            ValueError: ``seconds`` is not > 0.
+        """
         if not seconds > 0:
             raise ValueError(f"max_spread must be > 0 s, got {seconds!r}")
         self._input.max_spread = float(seconds)
 
     def feed(self, msg: can.Message, t_mono: float) -> list[StateEvent | FrameEvent]:
-        """One frame in, its events out. A template over the input receiver (``_input``: the
-        state group here, the sensor group in SensorWire) and three hooks: ``_is_input``
-        (this frame belongs to the input group), ``_opened`` (it opened a cycle) and
-        ``_state_event`` (the event of a completed cycle)."""
+        """One frame in, its events out.
+
+        A template over the input receiver (``_input``: the state group here, the sensor group
+        in SensorWire) and three hooks: ``_is_input`` (this frame belongs to the input group),
+        ``_opened`` (it opened a cycle) and ``_state_event`` (the event of a completed cycle).
+
+        Args:
+            msg: the received frame (its timestamp dates the arrival, FrameAge).
+            t_mono: monotonic s the daemon read it.
+
+        Returns:
+            The frame's FrameEvents, then the StateEvent of the cycle it completed, if any.
+        """
         rx = self._input
         done = rx.feed(msg)
         res = rx.last_result
@@ -401,4 +479,5 @@ class DbcWire:
         return bool(self.rx._pending)
 
     def poll(self, t_mono: float) -> list[StateEvent | FrameEvent]:
+        """No events come without a frame here, at any ``t_mono``: []."""
         return []

@@ -68,7 +68,15 @@ EXECUTORS: dict[str, Callable[[WorkerSpec], Worker]] = {SolverWorker.kind: Solve
 
 
 def make_worker(cfg, spec: WorkerSpec) -> Worker:
-    """The solver executor of ``controller.executor`` (config.resolved_executor)."""
+    """The solver executor ``controller.executor`` names (config.resolved_executor).
+
+    Args:
+        cfg: the daemon's DaemonConfig.
+        spec: what the executor builds.
+
+    Returns:
+        The executor, not started yet (:meth:`Worker.start`).
+    """
     from controller.daemon.config import resolved_executor
 
     return EXECUTORS[resolved_executor(cfg)](spec)

@@ -34,10 +34,20 @@ WORKER_GC_EVERY = 20  # answers between the solver process's young-generation co
 
 
 def busy_poll_window(t_last: float, period: float, spin: float) -> tuple[float, float]:
-    """(sleep until, spin until), monotonic s, of the wait for the request after the one read
-    at ``t_last``: it is due one ``period`` later; the worker sleeps until ``spin`` before,
-    then polls without sleeping until ``spin`` after (a sleeping process takes ~0.1 ms to wake
-    on a VM)."""
+    """When the wait for the next request sleeps and when it spins.
+
+    The next request is due one ``period`` after the one read at ``t_last``; the worker sleeps
+    until ``spin`` before, then polls without sleeping until ``spin`` after (a sleeping process
+    takes ~0.1 ms to wake on a VM).
+
+    Args:
+        t_last: monotonic s the last request was read.
+        period: s between requests.
+        spin: s either side of the due date.
+
+    Returns:
+        (sleep until, spin until), monotonic s.
+    """
     t_next = t_last + period
     return t_next - spin, t_next + spin
 
@@ -51,6 +61,7 @@ class _Pacer:
         self.t_last = -1e9
 
     def wait(self) -> None:
+        """Sleep, then spin, until a request waits or :func:`busy_poll_window`'s window ends."""
         if self.spin <= 0:
             return
         sleep_until, spin_until = busy_poll_window(self.t_last, self.period, self.spin)
@@ -61,6 +72,7 @@ class _Pacer:
             pass
 
     def received(self) -> None:
+        """Note that a request was read now: the next one is due a period later."""
         if self.spin > 0:
             self.t_last = time.monotonic()
 

@@ -74,10 +74,19 @@ class RequestLedger:
         self._discard.clear()
 
     def discard(self, rid: int) -> None:
-        """Its answer is no longer wanted (a speculative request for a state that then degraded
-        the daemon): dropped when it arrives, not counted as a late answer."""
+        """Drop request ``rid``'s answer when it arrives, counted in ``discarded``, not as late.
+
+        For a speculative request whose state then degraded the daemon.
+        """
         self._discard.add(rid)
 
     def oldest_age(self, now: float) -> float:
-        """Age (s) of the oldest unanswered request at ``now`` (monotonic s); 0 if none."""
+        """Age of the oldest unanswered request.
+
+        Args:
+            now: monotonic s.
+
+        Returns:
+            s; 0 if none.
+        """
         return now - min(self.oldest_sent.values()) if self.oldest_sent else 0.0

@@ -44,6 +44,8 @@ RawAnswer = tuple[int, int, tuple[float, ...], float, float, int]
 
 @dataclass
 class Answer:
+    """The solver's answer to one request, as the loop gets it; ``forces``: (4,) N, FL FR RL RR."""
+
     req_id: int
     seq64: int
     forces: np.ndarray
@@ -69,7 +71,19 @@ class RequestEncoder:
         self.too_long = 0
 
     def encode(self, rid: int, seq64: int, meas: Measurement, budget: float) -> int:
-        """Pack the request; returns its length in bytes (REQUEST_BYTES without a preview)."""
+        """Pack one request into ``buf``.
+
+        Args:
+            rid: the request id.
+            seq64: the state's unwrapped sequence number.
+            meas: the state; its preview goes along unless it has more than PREVIEW_POINTS
+                points per track.
+            budget: s of solver time.
+
+        Returns:
+            The record's length in ``buf``, bytes: REQUEST_PREVIEW_BYTES with a preview, else
+            REQUEST_BYTES.
+        """
         pv = meas.preview
         if pv is not None and pv.heights.shape[1] > PREVIEW_POINTS:
             self.too_long += 1
@@ -101,7 +115,11 @@ class RequestDecoder:
         self._heights: np.ndarray | None = None
 
     def preview(self, data: bytes) -> RoadPreview | None:
-        """The RoadPreview carried by request ``data`` (None for a plain K_REQ)."""
+        """The road preview carried by request record ``data``.
+
+        Returns:
+            The RoadPreview (heights (2, n) m, read-only); None for a plain K_REQ record.
+        """
         if data[0] != K_REQ_PREVIEW:
             return None
         t, ds, n, valid = _PV_HEAD.unpack_from(data, _REQ.size)
@@ -116,29 +134,53 @@ class RequestDecoder:
 
 
 def request_fields(data: bytes) -> tuple[int, int, float, float, float, list[float]]:
-    """(request id, seq64, t s, speed m/s, budget s, state vector) of a request record."""
+    """The fields of a request record.
+
+    Returns:
+        (request id, seq64, t s, speed m/s, budget s, state: N_STATES floats, STATE_NAMES order).
+    """
     _, rid, s64, t, speed, budget, *xs = _REQ.unpack_from(data)
     return rid, s64, t, speed, budget, xs
 
 
 def request_ids(data: bytes) -> tuple[int, int]:
-    """(request id, seq64) of a request record."""
+    """(request id, seq64) of request record ``data``."""
     return _REQ.unpack_from(data)[1:3]
 
 
 def answer_record(rid: int, s64: int, u: tuple[float, ...], solve_s: float, cpu_s: float,
                   status: int) -> bytes:
-    """The answer record to request ``rid``: forces ``u`` (4, N), solve wall and CPU s."""
+    """The answer record to request ``rid``.
+
+    Args:
+        rid: the request id.
+        s64: the state's unwrapped sequence number.
+        u: (4,) forces, N, FL FR RL RR.
+        solve_s: wall s of the controller call.
+        cpu_s: thread CPU s of the controller call.
+        status: OK, ERROR or SKIPPED.
+
+    Returns:
+        ANSWER_BYTES bytes.
+    """
     return _ANS.pack(K_ANS, rid, s64, *u, solve_s, cpu_s, status)
 
 
 def skipped_record(rid: int, s64: int) -> bytes:
-    """The answer to a request the worker did not solve (a newer one was queued): SKIPPED."""
+    """The SKIPPED answer (zero forces, times) to request ``rid`` of state ``s64``, not solved.
+
+    A newer request was queued.
+    """
     return answer_record(rid, s64, (0.0, 0.0, 0.0, 0.0), 0.0, 0.0, SKIPPED)
 
 
 def answer_fields(data: bytes) -> RawAnswer | None:
-    """The fields of an answer record; None for any other record (READY, FAIL, malformed)."""
+    """The fields of an answer record.
+
+    Returns:
+        (rid, seq64, (4,) forces N FL FR RL RR, solve wall s, CPU s, status); None for any other
+        record (READY, FAIL, malformed).
+    """
     if not data or data[0] != K_ANS or len(data) != _ANS.size:
         return None
     _, rid, s64, u0, u1, u2, u3, dt, cpu, status = _ANS.unpack(data)
@@ -146,12 +188,16 @@ def answer_fields(data: bytes) -> RawAnswer | None:
 
 
 def ready_record(info: dict) -> bytes:
-    """READY with the controller's design timing (controller_timing) as JSON."""
+    """READY with the controller's design timing as JSON.
+
+    Args:
+        info: controller_timing's dict (ts, tau_c in s).
+    """
     return bytes([K_READY]) + json.dumps(info).encode()
 
 
 def ready_info(data: bytes) -> dict:
-    """The design timing of a READY record ({} if it carries none or cannot be read)."""
+    """The design timing (ts, tau_c in s) of READY record ``data`` ({} if none or unreadable)."""
     if len(data) <= 1:
         return {}
     try:
@@ -161,19 +207,22 @@ def ready_info(data: bytes) -> dict:
 
 
 def fail_record(exc: BaseException) -> bytes:
-    """FAIL with why the build failed (its type and text, at most FAIL_BYTES)."""
+    """FAIL with why the build failed: ``exc``'s type and text, at most FAIL_BYTES."""
     return bytes([K_FAIL]) + f"{type(exc).__name__}: {exc}".encode()[:FAIL_BYTES]
 
 
 def fail_text(data: bytes) -> str:
-    """The error text of a FAIL record."""
+    """The error text of FAIL record ``data``."""
     return data[1:].decode(errors="replace")
 
 
 def readable(fd: int, timeout: float) -> bool:
-    """Data waiting on the pipe's fd within ``timeout`` s: one ``select`` syscall, no clock
-    read (``Connection.poll`` builds a selector and reads the monotonic clock on each call,
-    ~8-20 us per read inside UML). A Connection does not buffer, so the fd tells the truth."""
+    """Whether data waits on the pipe's ``fd`` within ``timeout`` s (0: no wait).
+
+    One ``select`` syscall, no clock read (``Connection.poll`` builds a selector and reads the
+    monotonic clock on each call, ~8-20 us per read inside UML). A Connection does not buffer,
+    so the fd tells the truth. An interrupted ``select`` counts as no data.
+    """
     try:
         return bool(select.select([fd], [], [], timeout)[0])
     except InterruptedError:

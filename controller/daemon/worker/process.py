@@ -64,7 +64,14 @@ class SolverWorker(RequestLedger):
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, wait: float | None = 60.0) -> None:
-        """Start the process; with ``wait`` block until it is ready (raise WorkerError)."""
+        """Start the solver process; unless ``wait`` is None, block until it is ready.
+
+        Args:
+            wait: s to wait for READY; None: return at once (then :meth:`poll_ready`).
+
+        Raises:
+            WorkerError: not ready within ``wait`` s (the process is killed), or the build failed.
+        """
         parent, child = self._ctx.Pipe(duplex=True)
         self._proc = self._ctx.Process(target=_worker_main, args=(child, self.spec),
                                        name="truck-hil-solver", daemon=True)
@@ -82,7 +89,12 @@ class SolverWorker(RequestLedger):
                         raise WorkerError(f"solver worker not ready within {wait:g} s")
 
     def poll_ready(self, timeout: float = 0.0) -> bool:
-        """Non-blocking (or bounded) check for the READY message."""
+        """Whether the READY record has come, waiting for it up to ``timeout`` s (0: no wait).
+
+        Raises:
+            WorkerError: the process exited or died during start-up, or its build failed (FAIL;
+                the process is killed).
+        """
         if self.ready:
             return True
         assert self._conn is not None
@@ -104,6 +116,7 @@ class SolverWorker(RequestLedger):
         return self.ready
 
     def stop(self, timeout: float = 2.0) -> None:
+        """Send STOP and join the process up to ``timeout`` s (then kill it); reap killed ones."""
         if self._proc is None:
             return
         try:
@@ -121,9 +134,12 @@ class SolverWorker(RequestLedger):
 
     def kill(self, wait: float = 1.0) -> None:
         """SIGKILL our own child (a solver stuck in C cannot be stopped any other way).
-        ``wait``: s to wait for it to be reaped; 0: do not wait (it is reaped later, by
-        :meth:`reap`: joining here could hold the control loop for up to ``wait``, and
-        a killed process can be slow to exit inside UML)."""
+
+        Args:
+            wait: s to wait for it to be reaped; 0: do not wait (it is reaped later, by
+                :meth:`reap`: joining here could hold the control loop for up to ``wait``, and
+                a killed process can be slow to exit inside UML).
+        """
         if self._proc is not None and self._proc.is_alive():
             self._proc.kill()
             if wait > 0:
@@ -135,15 +151,21 @@ class SolverWorker(RequestLedger):
             self._conn = None
 
     def reap(self) -> int:
-        """Reap killed workers that have exited (non-blocking); returns how many are left."""
+        """Reap killed solver processes that have exited, without blocking.
+
+        Returns:
+            How many are still exiting.
+        """
         if self._dying:  # (nothing allocated in the usual case: called after every cycle)
             self._dying = [p for p in self._dying if p.is_alive()]
         return len(self._dying)
 
     def restart(self) -> None:
-        """Kill a hung worker and start a fresh one, waiting for neither (the old one is
-        reaped later, the new one is polled with ``poll_ready``): called from the control
-        loop, which keeps sending fallbacks meanwhile."""
+        """Kill a hung solver process and start a fresh one, waiting for neither.
+
+        The old one is reaped later, the new one is polled with :meth:`poll_ready`: called from
+        the control loop, which keeps sending fallbacks meanwhile. Counted in ``restarts``.
+        """
         self.kill(wait=0.0)
         self.reap()
         self.restarts += 1
@@ -151,6 +173,7 @@ class SolverWorker(RequestLedger):
 
     @property
     def pid(self) -> int | None:
+        """The solver process's id; None before the first start and after :meth:`stop`."""
         return self._proc.pid if self._proc is not None else None
 
     @property
@@ -160,7 +183,20 @@ class SolverWorker(RequestLedger):
 
     # -- per cycle -----------------------------------------------------------------------------
     def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
-        """Send one state; returns its request id."""
+        """Send one state to the solver process.
+
+        Args:
+            seq64: the state's unwrapped sequence number.
+            meas: the state, with its road preview if any.
+            budget: s of solver time.
+            now: monotonic s of the send.
+
+        Returns:
+            The request id.
+
+        Raises:
+            OSError, ValueError: the solver's pipe is gone.
+        """
         assert self._conn is not None
         rid = self._new_id()
         enc = self._encoder
@@ -185,8 +221,19 @@ class SolverWorker(RequestLedger):
 
     def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
              spin: float = 0.0) -> Answer | None:
-        """The answer to request ``rid`` if it arrives before ``deadline`` (monotonic s);
-        ``spin``: poll without sleeping for up to this long first (wake-up latency)."""
+        """The answer to request ``rid`` if it arrives before ``deadline``.
+
+        Answers to other requests read meanwhile are dropped as late.
+
+        Args:
+            rid: the id :meth:`request` returned.
+            deadline: monotonic s, on ``clock``.
+            clock: dates the answers read (Answer.received).
+            spin: s to poll without sleeping first (cuts the wake-up latency).
+
+        Returns:
+            The Answer; None if it did not come by ``deadline`` or the pipe is gone.
+        """
         if self._conn is None:
             return None
         fd = self._conn.fileno()
@@ -210,9 +257,14 @@ class SolverWorker(RequestLedger):
                 return None
 
     def drain(self, clock: Clock = time.monotonic) -> int:
-        """Read and discard every answer already waiting (late ones). Returns how many.
-        Nothing outstanding: nothing can be waiting (every request gets exactly one answer),
-        so no syscall (the loop drains twice per cycle)."""
+        """Read and drop every answer already waiting (late ones), without blocking.
+
+        Nothing outstanding once ready: nothing can be waiting (every request gets exactly one
+        answer), so no syscall (the loop drains twice per cycle).
+
+        Returns:
+            How many were dropped.
+        """
         n = 0
         if self._conn is None or (self.outstanding <= 0 and self.ready):
             return 0

@@ -40,15 +40,24 @@ class Worker(Protocol):
     controller_info: dict  # the controller's design timing (ts, tau_c in s); {} if it says none
 
     def start(self, wait: float | None = 60.0) -> None:
-        """Start building the controller; block up to ``wait`` s until ready (WorkerError if
-        not ready by then or the build failed). ``wait`` None: return at once (poll_ready)."""
+        """Start building the controller; unless ``wait`` is None, block until it is ready.
+
+        Args:
+            wait: s to block until ready; None: return at once (then :meth:`poll_ready`).
+
+        Raises:
+            WorkerError: not ready within ``wait`` s, or the build failed.
+        """
 
     def poll_ready(self, timeout: float = 0.0) -> bool:
-        """Whether the controller is ready, waiting up to ``timeout`` s (0: no wait); raises
-        WorkerError if the build failed or the solver died during start-up."""
+        """Whether the controller is built and warmed up, waiting up to ``timeout`` s (0: no wait).
+
+        Raises:
+            WorkerError: the build failed or the solver died during start-up.
+        """
 
     def stop(self, timeout: float = 2.0) -> None:
-        """Stop the solver, waiting up to ``timeout`` s for it to end (then killed)."""
+        """Stop the solver, waiting up to ``timeout`` s for it to end (else killed or abandoned)."""
 
     def kill(self) -> None:
         """End the solver now, whatever it is doing (a solve hung in C): the process is
@@ -59,8 +68,11 @@ class Worker(Protocol):
         new one is ready); counted in ``restarts``."""
 
     def reap(self) -> int:
-        """Reap killed solvers that have exited, without blocking; how many are still exiting
-        (0: none)."""
+        """Reap killed solvers that have exited, without blocking.
+
+        Returns:
+            How many killed solvers are still exiting (0: none).
+        """
 
     @property
     def pid(self) -> int | None:
@@ -73,24 +85,54 @@ class Worker(Protocol):
         the first start, while it runs and for the inline executor."""
 
     def discard(self, rid: int) -> None:
-        """Request ``rid``'s answer is no longer wanted: dropped on arrival, counted in
-        ``discarded``, not as late."""
+        """Drop request ``rid``'s answer on arrival, counted in ``discarded``, not as late."""
 
     def oldest_age(self, now: float) -> float:
-        """Age (s) at ``now`` of the oldest request still unanswered; 0 if none."""
+        """Age of the oldest request still unanswered.
+
+        Args:
+            now: monotonic s.
+
+        Returns:
+            s; 0 if none is outstanding.
+        """
 
     def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
-        """Ask for the forces of state ``meas`` (unwrapped sequence number ``seq64``) within
-        ``budget`` s of solver time, sent at ``now``; returns the request id (OSError or
-        ValueError if the solver's pipe is gone)."""
+        """Ask for the forces of one state.
+
+        Args:
+            seq64: the state's unwrapped sequence number.
+            meas: the state, with its road preview if any.
+            budget: s of solver time (an anytime controller's time budget).
+            now: monotonic s the request is sent at.
+
+        Returns:
+            The request id.
+
+        Raises:
+            OSError, ValueError: the solver's pipe is gone.
+        """
 
     def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
              spin: float = 0.0) -> Answer | None:
-        """The answer to request ``rid`` if it arrives before ``deadline``; None if not (or
-        the solver is gone). Answers to other requests read meanwhile are dropped (late).
-        ``spin``: poll without sleeping for up to this many s first (the process executor;
-        the others ignore it)."""
+        """The answer to request ``rid`` if it arrives before ``deadline``.
+
+        Answers to other requests read meanwhile are dropped (late).
+
+        Args:
+            rid: the id :meth:`request` returned.
+            deadline: monotonic s, on ``clock``.
+            clock: dates the answers read (Answer.received).
+            spin: s to poll without sleeping first (the process executor; the others ignore
+                it).
+
+        Returns:
+            The Answer; None if it did not come by ``deadline`` (or the solver is gone).
+        """
 
     def drain(self, clock: Clock = time.monotonic) -> int:
-        """Read and drop every answer already waiting (late ones), without blocking; how many
-        were dropped."""
+        """Read and drop every answer already waiting (late ones), without blocking.
+
+        Returns:
+            How many were dropped.
+        """

@@ -37,7 +37,18 @@ def _stall(seconds: float, hold_gil: bool) -> None:
 
 
 def build_controller(spec: WorkerSpec):
-    """The controller of ``spec`` (in whichever process calls it)."""
+    """The controller of ``spec``, built in whichever process calls it.
+
+    Built by ``spec.factory`` if set, else by controller.registry.make_controller, for the
+    truck of ``spec.params_path`` (None: the loaded truck) and the design truck of
+    ``spec.design_params_path`` (None: the same truck).
+
+    Returns:
+        The controller: ``command(Measurement)`` gives its (4,) N forces, FL FR RL RR.
+
+    Raises:
+        ValueError: the controller is offline only (controller.base.offline_only).
+    """
     from plant.params import load_params
 
     params = load_params(spec.params_path)
@@ -59,14 +70,19 @@ def build_controller(spec: WorkerSpec):
 
 
 def find_budget_attr(ctrl: Any) -> str | None:
-    """The name of the controller's time-budget attribute (BUDGET_ATTRS), None if it has none."""
+    """The name of ``ctrl``'s time-budget attribute (BUDGET_ATTRS), None if it has none."""
     return next((a for a in BUDGET_ATTRS if hasattr(ctrl, a)), None)
 
 
 def build_warm_controller(spec: WorkerSpec):
-    """The controller of ``spec``, warmed up (``spec.warmup_cycles`` calls on a zero state, so
-    first-call costs such as imports, caches and BLAS set-up fall before the first real cycle)
-    and reset; with the name of its time-budget attribute (None if it has none)."""
+    """The controller of ``spec``, warmed up and reset.
+
+    Warm-up: ``spec.warmup_cycles`` calls on a zero state, so first-call costs such as imports,
+    caches and BLAS set-up fall before the first real cycle.
+
+    Returns:
+        (controller, the name of its time-budget attribute; None if it has none).
+    """
     ctrl = build_controller(spec)
     ctrl.reset()
     x = np.zeros(N_STATES)
@@ -77,8 +93,12 @@ def build_warm_controller(spec: WorkerSpec):
 
 
 def controller_timing(ctrl) -> dict:
-    """The sampling time and computational delay a controller was designed for, if it says
-    (the MPC's ``settings.ts`` / ``settings.tau_c``, thesis Eq. 3.1); {} otherwise."""
+    """The sampling time and computational delay a controller was designed for, if it says.
+
+    Returns:
+        {"ts": s, "tau_c": s} from the MPC's ``settings.ts`` / ``settings.tau_c`` (thesis
+        Eq. 3.1), each only where it is a number; {} otherwise.
+    """
     st = getattr(ctrl, "settings", None)
     out = {}
     for key in ("ts", "tau_c"):
@@ -89,8 +109,9 @@ def controller_timing(ctrl) -> dict:
 
 
 def apply_realtime(spec: WorkerSpec) -> None:
-    """CPU affinity and SCHED_FIFO priority of the solver for the calling process or thread
-    (Linux: pid 0 = the caller), each skipped silently when not permitted: the main loop
+    """Set the solver's CPU affinity and SCHED_FIFO priority on the calling process or thread.
+
+    Linux: pid 0 = the caller. Each is skipped silently when not permitted: the main loop
     reports whether SCHED_FIFO was granted.
 
     The solver process builds its controller (seconds inside UML) at normal priority
@@ -98,7 +119,12 @@ def apply_realtime(spec: WorkerSpec) -> None:
     (``spec.sched_priority``: :func:`controller.realtime.solver_priority` of the loop's) only
     when ready: a restart from the control loop's thread (SCHED_FIFO, reset-on-fork normally
     keeps it from inheriting it) must never run the build at the loop's own priority, where it
-    would starve the loop."""
+    would starve the loop.
+
+    Args:
+        spec: ``cpu_affinity`` (CPU numbers; empty or None: unchanged) and ``sched_priority``
+            (1-99; None or 0: unchanged).
+    """
     if spec.cpu_affinity:
         realtime.set_affinity(spec.cpu_affinity)
     if spec.sched_priority:
@@ -106,8 +132,18 @@ def apply_realtime(spec: WorkerSpec) -> None:
 
 
 def injected(u: np.ndarray, inj: Injection, s64: int, xs) -> np.ndarray:
-    """The forces after the test injections of state ``s64``: NaN (nan_seqs) or an active
-    5 kN force along the damper velocities x[11:15] (active_seqs); ``u`` itself otherwise."""
+    """The forces after the test injections of state ``s64``.
+
+    Args:
+        u: (4,) N, FL FR RL RR: the controller's command.
+        inj: the injections.
+        s64: the state's unwrapped sequence number.
+        xs: (22,) state; x[11:15] are the damper velocities, m/s.
+
+    Returns:
+        (4,) N: [NaN, 0, 0, 0] (nan_seqs) or an active 5 kN force along the damper velocities
+        (active_seqs); ``u`` itself otherwise.
+    """
     if s64 in inj.nan_seqs:
         u = np.array([np.nan, 0.0, 0.0, 0.0])
     if s64 in inj.active_seqs:
@@ -117,9 +153,24 @@ def injected(u: np.ndarray, inj: Injection, s64: int, xs) -> np.ndarray:
 
 def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float, speed: float,
               budget: float, xs, preview=None) -> tuple[tuple[float, ...], float, float, int]:
-    """One controller call with the test injections: (forces, wall s, thread CPU s, status);
-    ``preview``: the state's Measurement.preview. Any exception becomes status ERROR with zero
-    forces (the loop then falls back)."""
+    """One controller call with the test injections.
+
+    Any exception becomes status ERROR with zero forces (the loop then falls back).
+
+    Args:
+        ctrl: the controller (:func:`build_warm_controller`).
+        budget_attr: its time-budget attribute, set to ``budget`` first; None: none.
+        inj: the test injections.
+        s64: the state's unwrapped sequence number (the Measurement's seq is s64 % 256).
+        t: the state's date, s.
+        speed: vehicle speed, m/s.
+        budget: s of solver time.
+        xs: (22,) state, STATE_NAMES order.
+        preview: the state's Measurement.preview (None: none).
+
+    Returns:
+        ((4,) forces N FL FR RL RR, wall s, thread CPU s, status OK or ERROR).
+    """
     t0, c0 = time.perf_counter(), time.thread_time()
     status = OK
     try:

@@ -8,7 +8,11 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True)
 class Injection:
-    """Test-only misbehaviour of the solver, keyed by the unwrapped state sequence number."""
+    """Test-only misbehaviour of the solver, keyed by the unwrapped state sequence number.
+
+    ``slow_s``, ``block_s``: s a slow / blocking state stalls the solver before its controller
+    call.
+    """
 
     slow_seqs: tuple[int, ...] = ()
     slow_s: float = 0.006
@@ -20,6 +24,7 @@ class Injection:
 
     @property
     def any(self) -> bool:
+        """Whether any state is slowed, blocked or answered NaN or active (hold_gil aside)."""
         return bool(self.slow_seqs or self.block_seqs or self.nan_seqs or self.active_seqs)
 
 

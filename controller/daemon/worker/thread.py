@@ -28,7 +28,7 @@ READY_POLL = 0.05  # s: the longest single wait of start(wait) for the thread's 
 
 
 def build_error(exc: BaseException) -> str:
-    """A failed build as the executors report it: its type and text, at most FAIL_BYTES."""
+    """A failed build as the executors report it: ``exc``'s type and text, at most FAIL_BYTES."""
     return f"{type(exc).__name__}: {exc}"[:FAIL_BYTES]
 
 
@@ -67,6 +67,17 @@ class ThreadWorker(RequestLedger):
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self, wait: float | None = 60.0) -> None:
+        """Start a solver thread that builds the controller; unless ``wait`` is None, wait.
+
+        Sets the interpreter's switch interval to at most SWITCH_INTERVAL until :meth:`stop`.
+
+        Args:
+            wait: s to wait until ready; None: return at once (then :meth:`poll_ready`).
+
+        Raises:
+            WorkerError: not ready within ``wait`` s (the thread is abandoned), or the build
+                failed.
+        """
         if self._switch_old is None:
             self._switch_old = sys.getswitchinterval()
             sys.setswitchinterval(min(self._switch_old, SWITCH_INTERVAL))
@@ -135,6 +146,11 @@ class ThreadWorker(RequestLedger):
                 self._cv.notify_all()
 
     def poll_ready(self, timeout: float = 0.0) -> bool:
+        """Whether the controller is built and warmed up, waiting up to ``timeout`` s (0: no wait).
+
+        Raises:
+            WorkerError: the build failed.
+        """
         if self.ready:
             return True
         with self._cv:
@@ -146,6 +162,7 @@ class ThreadWorker(RequestLedger):
         return self.ready
 
     def stop(self, timeout: float = 2.0) -> None:
+        """Stop the solver thread, joined up to ``timeout`` s; restore the switch interval."""
         with self._cv:
             self._stopping = True
             self._cv.notify_all()
@@ -164,16 +181,18 @@ class ThreadWorker(RequestLedger):
             self._cv.notify_all()
 
     def restart(self) -> None:
+        """Abandon the solver thread and start a fresh one, not waiting; counted in ``restarts``."""
         self.kill()
         self.restarts += 1
         self.start(wait=None)
 
     def reap(self) -> int:
-        """Nothing to reap (a thread is abandoned, not killed): the Worker interface."""
+        """Nothing to reap (a thread is abandoned, not killed): 0, for the Worker interface."""
         return 0
 
     @property
     def pid(self) -> int | None:
+        """The daemon's own process id while a solver thread is started, else None."""
         return os.getpid() if self._thread is not None else None
 
     @property
@@ -183,6 +202,17 @@ class ThreadWorker(RequestLedger):
 
     # -- per cycle -----------------------------------------------------------------------------
     def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+        """Hand one state to the solver thread; an older one not started yet is answered SKIPPED.
+
+        Args:
+            seq64: the state's unwrapped sequence number.
+            meas: the state, with its road preview if any.
+            budget: s of solver time.
+            now: monotonic s of the request.
+
+        Returns:
+            The request id.
+        """
         rid = self._new_id()
         req = (rid, seq64, float(meas.t), float(meas.speed), budget,
                np.array(meas.x, dtype=float), meas.preview)  # (a RoadPreview is immutable)
@@ -197,8 +227,19 @@ class ThreadWorker(RequestLedger):
 
     def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
              spin: float = 0.0) -> Answer | None:
-        """The answer to request ``rid`` if it arrives before ``deadline`` (monotonic s).
-        ``spin`` is ignored: spinning would hold the GIL the solver thread needs."""
+        """The answer to request ``rid`` if it arrives before ``deadline``.
+
+        Answers to other requests read meanwhile are dropped as late.
+
+        Args:
+            rid: the id :meth:`request` returned.
+            deadline: monotonic s, on ``clock``.
+            clock: dates the answers read (Answer.received).
+            spin: ignored: spinning would hold the GIL the solver thread needs.
+
+        Returns:
+            The Answer; None if it did not come by ``deadline``.
+        """
         while True:
             with self._cv:
                 while not self._answers:
@@ -216,6 +257,11 @@ class ThreadWorker(RequestLedger):
                 return None
 
     def drain(self, clock: Clock = time.monotonic) -> int:
+        """Drop every answer already queued (late ones), without waiting.
+
+        Returns:
+            How many were dropped.
+        """
         n = 0
         while True:
             with self._cv:
