@@ -177,7 +177,8 @@ def make_wire(cfg, params):
     sensors = load_sensors(cfg.estimation.sensors)  # checked by the config already
     try:
         return SensorWire(params, sensors, period=cfg.timing.period,
-                          actuation_delay=cfg.timing.actuation_delay, dbc_path=cfg.bus.dbc)
+                          actuation_delay=cfg.timing.actuation_delay, dbc_path=cfg.bus.dbc,
+                          clocked=not cfg.testing.lockstep_plant)
     except (OSError, ValueError) as exc:
         raise type(exc)(f"estimation / bus.dbc: {exc}") from None
 

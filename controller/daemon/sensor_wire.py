@@ -16,6 +16,17 @@ either (the damper ECU's own law holds) and the watchdog's recovery starts after
 after a fault the velocity estimate can still be off by more than the safety band, and a
 recovering passive answer taken at it could be active at the true velocity.
 
+A sensor cycle lost on the way (a frame dropped, or given up incomplete by the assembler) is a
+step the estimator would otherwise skip: one step behind, its damper velocity estimate is off
+by the velocity change over a period (~0.1 m/s on the random road, decaying over ~25 cycles),
+far outside the safety band. So each cycle the counter says is missing, up to
+:data:`MAX_BRIDGED` in a row, is bridged by a step on readings interpolated linearly between
+the cycles either side of the gap, with the force acting then (a step on no readings would
+keep the front end integrating the last acceleration: ~0.04 m/s off; over two lost cycles
+the interpolation is ~0.06 m/s off). A longer gap, or a silence long enough for the 15-value
+counter to have wrapped (:func:`bridge_gap`), cannot be bridged: the estimate then settles
+for ``settle_cycles`` as after a sensor fault. docs/estimation.md has the measurements.
+
 The estimator's input is the force acting over the last cycle: the damper ECU applies
 command n at t_n + tau_c (timing.actuation_delay), so at cycle k it is the command that
 answered cycle k - 1 - tau_c / Ts. The loop reports every state-answering command it sent
@@ -29,6 +40,7 @@ import math
 
 import numpy as np
 
+from controller.daemon import watchdog as W
 from controller.daemon.wire import DbcWire, StateEvent
 from controller.estimation.monitor import MonitorSettings, SensorMonitor
 from controller.estimation.online import make_estimator
@@ -37,17 +49,46 @@ from plant.sensors.params import SensorParams
 from plant.state import DEFL_RATE, Measurement
 
 
+MAX_BRIDGED = 1  # lost sensor cycles in a row the estimator steps through (interpolated)
+
+
+def bridge_gap(last_seq: int | None, last_t: float, seq: int, t: float, period: float | None,
+               modulus: int) -> int | None:
+    """Sensor cycles lost between the last cycle and this one, if the estimator can bridge them.
+
+    Args:
+        last_seq, last_t: counter and bus time (s) of the last cycle (None: no cycle yet).
+        seq, t: counter and bus time (s) of this cycle.
+        period: s, the sensor frame period (None: bus time is not real time, as in lockstep,
+            where the plant waits for answers; only the counter counts).
+        modulus: the counter's modulus (15).
+
+    Returns:
+        0..MAX_BRIDGED cycles to predict through; None when the gap cannot be bridged: more than
+        MAX_BRIDGED lost, or so long a silence (a whole counter turn, ``modulus`` - 1 periods
+        beyond the counter's gap) that the counter may have wrapped.
+    """
+    if last_seq is None:
+        return 0
+    gap = (seq - last_seq - 1) % modulus
+    if gap > MAX_BRIDGED or (period is not None and t - last_t > (gap + modulus) * period):
+        return None
+    return gap
+
+
 class SensorWire(DbcWire):
     """DbcWire on sensor frames with the estimator in it (module docstring).
 
     params: the truck the estimator's design model is built on (the daemon's
     controller.params); sensors: the sensor set (SensorParams; its frame period must be the
-    control period); actuation_delay: s, tau_c.
+    control period); actuation_delay: s, tau_c; clocked: the bus time is real time (False in
+    lockstep: a silence then says nothing about lost cycles, :func:`bridge_gap`).
     """
 
     def __init__(self, params: TruckParams, sensors: SensorParams, *, period: float,
                  actuation_delay: float, dbc_path: str | None = None,
-                 monitor: MonitorSettings | None = None, settle_cycles: int = 40) -> None:
+                 monitor: MonitorSettings | None = None, settle_cycles: int = 40,
+                 clocked: bool = True) -> None:
         super().__init__(dbc_path)
         from dbc.sensors import SensorAssembler
 
@@ -79,7 +120,14 @@ class SensorWire(DbcWire):
         self.settle_cycles = int(settle_cycles)
         self._settle = 0  # cycles left in which the estimate is still settling
         self._y = np.empty(len(self.sensor_model.range_min))  # readings the estimator uses
+        self._prev_y = np.full(len(self.sensor_model.range_min), np.nan)  # last cycle's readings
+        self._gap_y = np.empty(len(self.sensor_model.range_min))  # a lost cycle's readings
+        self._period = float(period) if clocked else None
+        self._last_seq: int | None = None  # counter and bus time of the last cycle
+        self._last_t = 0.0
         self.state_frames_ignored = 0
+        self.bridged_cycles = 0  # lost cycles the estimator predicted through
+        self.unbridged_gaps = 0  # gaps it could not bridge (the estimate settled after them)
 
     # -- the loop's side ----------------------------------------------------------------------
     def commanded(self, seq: int, forces: np.ndarray, mode_name: str) -> None:
@@ -98,6 +146,8 @@ class SensorWire(DbcWire):
         out = self.sx.sensor_stats()
         out["faults"] = {f"{c}/{k}": n for (c, k), n in sorted(self.monitor.counts.items())}
         out["state_frames_ignored"] = self.state_frames_ignored
+        out["bridged_cycles"] = self.bridged_cycles
+        out["unbridged_gaps"] = self.unbridged_gaps
         return out
 
     # -- the input group's hooks (DbcWire.feed): the sensor frames ------------------------------
@@ -121,22 +171,48 @@ class SensorWire(DbcWire):
         np.multiply(self.estimator.x[DEFL_RATE], -self._c_fs, out=self._u)
         return self._u
 
+    def _step(self, s: int, readings: np.ndarray) -> np.ndarray:
+        """One estimator step for the cycle with wire seq ``s`` (readings NaN: lost)."""
+        x = self.estimator.update(readings, self._acting(s))
+        self._seq_cycle[s] = self._cycles
+        self._sent_at[s] = -1
+        self._cycles += 1
+        return x
+
+    def _bridge(self, s: int, t: float, y: np.ndarray) -> bool:
+        """Step through the cycles lost before seq ``s`` (bus time t, usable readings y) on
+        readings interpolated from the last cycle's to y; False if the gap cannot be bridged."""
+        gap = bridge_gap(self._last_seq, self._last_t, s, t, self._period, self.seq_modulus)
+        self._last_seq, self._last_t = s, t
+        if gap is None:
+            self.unbridged_gaps += 1
+            return False
+        for j in range(1, gap + 1):
+            w = j / (gap + 1)
+            np.multiply(self._prev_y, 1.0 - w, out=self._gap_y)
+            self._gap_y += w * y
+            self._step((s - gap - 1 + j) % self.seq_modulus, self._gap_y)
+        self.bridged_cycles += gap
+        return True
+
     def _state_event(self, cyc, t_arrival: float) -> StateEvent:
         self._open = None
         s = int(cyc.seq) % self.seq_modulus
         y = cyc.readings
-        x = self.estimator.update(self.monitor.usable(y, self._y), self._acting(s))
-        self._seq_cycle[s] = self._cycles
-        self._sent_at[s] = -1
-        self._cycles += 1
+        usable = self.monitor.usable(y, self._y)
+        bridged = self._bridge(s, float(cyc.timestamp), usable)
+        self._prev_y[:] = usable
+        x = self._step(s, usable)
         found = self.monitor.check(y, self.estimator.innovation, self.estimator.innovation_std)
         speed = float(y[-1]) if math.isfinite(y[-1]) else 0.0
         meas = Measurement(t=float(cyc.timestamp), x=x.copy(), speed=speed, seq=s)
         meas.preview = self._preview_for(meas.t)
         faults = sorted({f"sensor_{kind}" for _, kind in found})
-        if found:
+        if found or not bridged:
             self._settle = self.settle_cycles
         elif self._settle:
             self._settle -= 1
-            faults = ["sensor_settling"]
+            faults = [W.SENSOR_SETTLING]
+        if not bridged and not found:
+            faults = [W.SENSOR_SETTLING]
         return StateEvent(meas, s, t_arrival, faults, sensors=tuple(found))

@@ -176,3 +176,70 @@ def test_after_a_sensor_fault_the_estimate_settles_before_it_is_used_again():
     assert kinds[40:] == [()] * 20
     with pytest.raises(ValueError, match="settle_cycles"):
         SensorWire(P, load_sensors(), period=T, actuation_delay=T, settle_cycles=-1)
+
+
+@pytest.mark.parametrize("last,last_t,seq,t,period,gap", [
+    (None, 0.0, 7, 1.0, T, 0),  # the first cycle
+    (3, 1.0, 4, 1.0 + T, T, 0),  # the next one
+    (3, 1.0, 5, 1.0 + 2 * T, T, 1),  # one lost: bridged
+    (14, 1.0, 1, 1.0 + 2 * T, T, 1),  # one lost across the counter's wrap (0..14)
+    (3, 1.0, 6, 1.0 + 3 * T, T, None),  # two lost: more than MAX_BRIDGED
+    (3, 1.0, 4, 1.0 + 15 * T, T, 0),  # a silence the counter still tells (< a whole turn)
+    (3, 1.0, 4, 1.0 + 15.1 * T, T, None),  # long enough for 16 cycles: may have wrapped
+    (3, 1.0, 4, 1.0 + 99.0, None, 0),  # lockstep: the counter alone counts
+])
+def test_bridge_gap_counts_lost_cycles_and_refuses_what_it_cannot_tell(last, last_t, seq, t,
+                                                                       period, gap):
+    from controller.daemon.sensor_wire import MAX_BRIDGED, bridge_gap
+
+    assert MAX_BRIDGED == 1
+    assert bridge_gap(last, last_t, seq, t, period, 15) == gap
+
+
+def _feed_all(w: SensorWire, codec: SensorCodec, ys: np.ndarray, lost=(), t_of=None):
+    evs = []
+    for k, y in enumerate(ys):
+        if k in lost:
+            continue
+        t = k * T if t_of is None else t_of(k)
+        for m in frames_of(codec, y, k, t):
+            evs += [e for e in w.feed(m, t) if isinstance(e, StateEvent)]
+    return evs
+
+
+def test_a_lost_cycle_is_stepped_through_on_readings_interpolated_across_it():
+    """Cycle 40 never arrives: the estimator steps through it on the mean of cycles 39 and 41
+    (the reference, written out here), so the estimate after it is the uninterrupted one's."""
+    w, codec = wire(), SensorCodec()
+    ref, _ = make_estimator(P)
+    ys = readings(60, seed=3)
+    c_fs = P.dampers.failsafe_coefficient
+    evs = _feed_all(w, codec, ys, lost={40})
+    assert [e.seq for e in evs] == [k % 15 for k in range(60) if k != 40]
+    assert all(not e.faults for e in evs)
+    q = [codec.quantize(y) for y in ys]
+    q[40] = 0.5 * q[39] + 0.5 * q[41]
+    for k in range(60):
+        ref.update(q[k], -c_fs * ref.x[DEFL_RATE])  # no command sent: the fail-safe law acts
+        if k != 40:
+            e = evs[k if k < 40 else k - 1]
+            np.testing.assert_allclose(e.meas.x, ref.x, rtol=0, atol=1e-12, err_msg=str(k))
+    st = w.sensor_stats()
+    assert st["bridged_cycles"] == 1 and st["unbridged_gaps"] == 0
+
+
+def test_two_lost_cycles_or_a_silence_the_counter_cannot_tell_settle_the_estimate():
+    settle = 5
+    codec = SensorCodec()
+    ys = readings(50, seed=4)
+    for lost, t_of in (({20, 21}, None),  # two in a row: more than MAX_BRIDGED
+                       ((), lambda k: k * T + (0.1 if k >= 20 else 0.0))):  # 100 ms silence
+        w = SensorWire(P, load_sensors(), period=T, actuation_delay=T, settle_cycles=settle)
+        evs = _feed_all(w, codec, ys, lost=lost, t_of=t_of)
+        kinds = [tuple(e.faults) for e in evs]
+        first = 20  # index in evs of the first cycle after the gap
+        assert kinds[:first] == [()] * first
+        # the cycle after the gap and settle - 1 more: not trusted, no sensor named
+        assert kinds[first:first + settle + 1] == [("sensor_settling",)] * (settle + 1), kinds
+        assert kinds[first + settle + 1:] == [()] * (len(evs) - first - settle - 1)
+        assert w.sensor_stats()["unbridged_gaps"] == 1

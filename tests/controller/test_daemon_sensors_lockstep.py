@@ -154,3 +154,22 @@ def test_a_dropped_sensor_frame_is_a_timeout_fault():
     assert summary["input_faults"].get("timeout", 0) > 0, summary["input_faults"]
     assert summary["sensor_frames"]["missing"].get("SensorChassisAccel", 0) >= 10
     assert [r for r in recs if r["event"] == "mode"][-1]["new"] == "ACTIVE"
+
+
+def test_a_lost_sensor_cycle_is_bridged_and_no_answer_after_it_is_active():
+    """One sensor cycle lost every 0.2 s (its SensorHeights frame dropped: the cycle never
+    completes). The daemon steps its estimator through each on interpolated readings, so the
+    passive answers of the recovery after it are taken at an estimate still inside
+    estimation.velocity_uncertainty (a skipped step is ~0.1 m/s off: active at the damper)."""
+    drops = [{"kind": "sensor_frame_drop", "frames": ["SensorHeights"], "start": t - 0.002,
+              "stop": t + 0.002} for t in np.arange(0.6, 2.0, 0.2)]  # one 5 ms frame each
+    res, loop, wire, summary, recs = run(drops, duration=2.0, wait=0.25)
+    st = summary["sensor_frames"]
+    assert st["incomplete_cycles"] == len(drops) == st["bridged_cycles"], st
+    assert st["unbridged_gaps"] == 0
+    assert res.summary.get("non_passive_active", 0) == 0, res.summary
+    v_est = loop.test_v
+    err = np.array([np.asarray(r.v_state) - v_est[n] for n, r in res.node_answers.items()
+                    if n in v_est and n > 20])
+    assert len(err) > 300
+    assert np.abs(err).max() < loop.cfg.estimation.velocity_uncertainty
