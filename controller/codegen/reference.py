@@ -4,11 +4,12 @@
 ``SafetyModel.check`` (forces quantised by the codec's round trip, DBC-range clipped as the
 daemon's wire does) or ``SafetyModel.passive_command`` when the MPC fell back ->
 ``Codec.encode_command``. The generated C must produce the same bytes (tests/controller/
-test_codegen.py). Modes follow controller/daemon/loop.py: ACTIVE when accepted,
-FALLBACK_SOLVER_FAILURE for a solver fallback or a non-finite answer, FALLBACK_SAFETY_REJECT
-otherwise; a cycle that fails decoding gives FALLBACK_BAD_INPUT and a repeated state counter
-FALLBACK_STALE_INPUT, both with zero forces and the last good state's sequence number (the MPC
-is not run for them).
+test_codegen.py). The mode is the daemon's decision rule (controller/daemon/decision.py
+``decide``): ACTIVE when accepted, FALLBACK_SOLVER_FAILURE for a solver fallback or a
+non-finite answer, FALLBACK_SAFETY_REJECT otherwise; a cycle that fails decoding is a content
+fault (FALLBACK_BAD_INPUT) and a repeated state counter a sequence fault
+(FALLBACK_STALE_INPUT), both with zero forces (no velocity is known to apply the passive law
+at) and the last good state's sequence number (the MPC is not run for them).
 """
 
 from __future__ import annotations
@@ -16,10 +17,20 @@ from __future__ import annotations
 import numpy as np
 
 from controller.codegen.export import default_safety_limits
-from controller.daemon.safety import BAD_SHAPE, NON_FINITE, SafetyLimits, SafetyModel
+from controller.daemon import watchdog as W
+from controller.daemon.decision import CycleInputs, Outcome, decide
+from controller.daemon.safety import SafetyLimits, SafetyModel
 from controller.mpc.controller import MpcController
 from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperCommand, FrameError
+
+
+def _mode(inputs: CycleInputs) -> CommandMode:
+    """The command mode the daemon's decision gives (every cycle here sends one), as the DBC's
+    mode (the daemon's wire enum has the same values)."""
+    mode = decide(inputs).mode
+    assert mode is not None
+    return CommandMode(int(mode))
 
 
 class PythonStep:
@@ -39,10 +50,12 @@ class PythonStep:
         self._have_state = False
 
     def quantize(self, u: np.ndarray) -> np.ndarray:
+        """(4,) N: the forces clipped to the DBC range and quantised as the wire does."""
         f = np.clip(np.asarray(u, dtype=float), self._f_lo, self._f_hi)
         return self.codec.quantize_command(DamperCommand(seq=0, forces=f)).forces
 
     def reset(self) -> None:
+        """Start over: controller, safety rate reference, cycle count and sequence."""
         self.ctrl.reset()
         self.safety.reset()
         self.k = 0
@@ -58,8 +71,8 @@ class PythonStep:
         except FrameError:
             frame, stale = None, False
         if frame is None or stale:
-            mode = (CommandMode.FALLBACK_STALE_INPUT if stale
-                    else CommandMode.FALLBACK_BAD_INPUT)
+            kind = W.REPEATED if stale else W.OUT_OF_RANGE
+            mode = _mode(CycleInputs(W.Mode.DEGRADED, (kind,)))
             forces = self.quantize(np.zeros(4))
             self.safety.record(forces, t)
             seq = self._last_seq
@@ -71,15 +84,13 @@ class PythonStep:
             u = self.ctrl.command(meas)
             if self.ctrl.stats.fallbacks > fb0:
                 verdict = self.safety.passive_command(v, t)
-                mode = CommandMode.FALLBACK_SOLVER_FAILURE
+                inputs = CycleInputs(W.Mode.ACTIVE, outcome=Outcome.ERROR)
             else:
                 verdict = self.safety.check(u, v, t, True)
-                if verdict.accepted:
-                    mode = CommandMode.ACTIVE
-                elif verdict.reasons[0] in (NON_FINITE, BAD_SHAPE):
-                    mode = CommandMode.FALLBACK_SOLVER_FAILURE
-                else:
-                    mode = CommandMode.FALLBACK_SAFETY_REJECT
+                inputs = CycleInputs(W.Mode.ACTIVE, outcome=Outcome.FORCES,
+                                     accepted=verdict.accepted,
+                                     reject_reason=verdict.reasons[0] if verdict.reasons else "")
+            mode = _mode(inputs)
             forces = verdict.forces
             seq = self._last_seq = int(frame.seq)
         msg = self.codec.encode_command(DamperCommand(seq=seq, forces=forces, mode=mode),

@@ -48,7 +48,6 @@ from plant.params import TruckParams
 from plant.sensors.params import SensorParams
 from plant.state import DEFL_RATE, Measurement
 
-
 MAX_BRIDGED = 1  # lost sensor cycles in a row the estimator steps through (interpolated)
 
 
