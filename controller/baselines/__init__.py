@@ -23,6 +23,14 @@ BASELINES: dict[str, tuple[str, str]] = {  # registry name -> (module, factory)
 }
 
 
+def _entry(name: str) -> tuple[str, str]:
+    """(module, factory) of baseline ``name``; ValueError naming the known ones if unknown."""
+    try:
+        return BASELINES[name]
+    except KeyError:
+        raise ValueError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})") from None
+
+
 def actuator(name: str) -> str:
     """The actuator baseline ``name`` is designed for, without building it: its module's
     ACTUATOR ('semi-active' when the module has none; controller/base.py).
@@ -32,10 +40,7 @@ def actuator(name: str) -> str:
     """
     from controller.base import SEMI_ACTIVE
 
-    try:
-        module, _ = BASELINES[name]
-    except KeyError:
-        raise ValueError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})") from None
+    module, _ = _entry(name)
     return getattr(importlib.import_module(f"controller.baselines.{module}"), "ACTUATOR",
                    SEMI_ACTIVE)
 
@@ -50,9 +55,6 @@ def make(name: str, params: Any, design: Any = None) -> Any:
     Raises:
         ValueError: name is not a baseline.
     """
-    try:
-        module, factory = BASELINES[name]
-    except KeyError:
-        raise ValueError(f"unknown baseline {name!r} (known: {', '.join(BASELINES)})") from None
+    module, factory = _entry(name)
     mod = importlib.import_module(f"controller.baselines.{module}")
     return getattr(mod, factory)(params, design)

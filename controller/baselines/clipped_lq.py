@@ -149,15 +149,8 @@ class ClippedLqController(BaselineBase):
         return self.Ad - self.Bd @ self.K
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """LQ demand -K x0, x0 the state predicted tau_c ahead with the previous command.
-
-        Args:
-            meas: the measurement x comes from (unused).
-            x: (22,) measured state, SI.
-
-        Returns:
-            (4,) N, FL FR RL RR, before saturation.
-        """
+        """LQ demand -K x0, x0 the state predicted tau_c ahead with the previous command: (4,) N
+        before saturation (arguments as ``BaselineBase.demand``)."""
         u_prev = self._u_prev / self.u_max
         if self.lag_tau is None:
             z0 = self.A_tau @ x + self.B_tau @ u_prev

@@ -27,15 +27,12 @@ GROUNDHOOK_CP_RATIO = 1.5
 
 
 def groundhook_demand(v_u: np.ndarray, v_rel: np.ndarray, c_gnd: np.ndarray) -> np.ndarray:
-    """Clipped groundhook force demand: +c_gnd v_u where v_u v_rel < 0, else 0.
+    """Clipped groundhook force demand, (4,) N: +c_gnd v_u where v_u v_rel < 0, else 0.
 
     Args:
         v_u: (4,) absolute vertical axle-point velocity, m/s.
         v_rel: (4,) damper velocity, m/s.
         c_gnd: (4,) groundhook coefficient, N*s/m.
-
-    Returns:
-        (4,) N.
     """
     v_u, v_rel = np.asarray(v_u, dtype=float), np.asarray(v_rel, dtype=float)
     return np.where(v_u * v_rel < 0, np.asarray(c_gnd) * v_u, 0.0)
@@ -55,15 +52,8 @@ class GroundhookController(BaselineBase):
         self.c_p = per_damper(GROUNDHOOK_CP_RATIO * self.b_pass if c_p is None else c_p, "c_p")
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Groundhook plus parallel passive demand.
-
-        Args:
-            meas: the measurement x comes from (unused).
-            x: (22,) measured state, SI.
-
-        Returns:
-            (4,) N, FL FR RL RR, before saturation.
-        """
+        """Groundhook plus parallel passive demand: (4,) N before saturation
+        (arguments as ``BaselineBase.demand``)."""
         _, v_u = self.kin.velocities(x)
         v_rel = x[DEFL_RATE]
         return groundhook_demand(v_u, v_rel, self.c_gnd) + parallel_passive(v_rel, self.c_p)

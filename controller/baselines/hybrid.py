@@ -60,15 +60,8 @@ class HybridController(BaselineBase):
             raise ValueError(f"hybrid: alpha must be in [0, 1], got {self.alpha}")
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Hybrid plus parallel passive demand.
-
-        Args:
-            meas: the measurement x comes from (unused).
-            x: (22,) measured state, SI.
-
-        Returns:
-            (4,) N, FL FR RL RR, before saturation.
-        """
+        """Hybrid plus parallel passive demand: (4,) N before saturation
+        (arguments as ``BaselineBase.demand``)."""
         v_s, v_u = self.kin.velocities(x)
         v_rel = x[DEFL_RATE]
         return hybrid_demand(v_s, v_u, v_rel, self.gain, self.alpha) + parallel_passive(

@@ -125,15 +125,8 @@ class ShAddController(BaselineBase):
         return a
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Mixed SH-ADD demand -c_i v_rel (c_high or c_low per corner).
-
-        Args:
-            meas: the measurement x comes from (unused).
-            x: (22,) measured state, SI.
-
-        Returns:
-            (4,) N, FL FR RL RR, before saturation.
-        """
+        """Mixed SH-ADD demand -c_i v_rel (c_high or c_low per corner): (4,) N before saturation
+        (arguments as ``BaselineBase.demand``)."""
         v_s, _ = self.kin.velocities(x)
         a_s = self.sprung_acceleration(x, v_s)
         v_rel = x[DEFL_RATE]

@@ -31,15 +31,12 @@ SKYHOOK_CP_RATIO = 0.0
 
 
 def skyhook_demand(v_s: np.ndarray, v_rel: np.ndarray, c_sky: np.ndarray) -> np.ndarray:
-    """Clipped skyhook force demand: -c_sky v_s where v_s v_rel > 0, else 0.
+    """Clipped skyhook force demand, (4,) N: -c_sky v_s where v_s v_rel > 0, else 0.
 
     Args:
         v_s: (4,) absolute vertical chassis-point velocity, m/s.
         v_rel: (4,) damper velocity, m/s.
         c_sky: (4,) skyhook coefficient, N*s/m.
-
-    Returns:
-        (4,) N.
     """
     v_s, v_rel = np.asarray(v_s, dtype=float), np.asarray(v_rel, dtype=float)
     return np.where(v_s * v_rel > 0, -np.asarray(c_sky) * v_s, 0.0)
@@ -63,15 +60,8 @@ class SkyhookController(BaselineBase):
         self.c_p = per_damper(SKYHOOK_CP_RATIO * self.b_pass if c_p is None else c_p, "c_p")
 
     def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Skyhook plus parallel passive demand.
-
-        Args:
-            meas: the measurement x comes from (unused).
-            x: (22,) measured state, SI.
-
-        Returns:
-            (4,) N, FL FR RL RR, before saturation.
-        """
+        """Skyhook plus parallel passive demand: (4,) N before saturation
+        (arguments as ``BaselineBase.demand``)."""
         v_s, _ = self.kin.velocities(x)
         v_rel = x[DEFL_RATE]
         return skyhook_demand(v_s, v_rel, self.c_sky) + parallel_passive(v_rel, self.c_p)

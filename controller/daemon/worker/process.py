@@ -183,16 +183,7 @@ class SolverWorker(RequestLedger):
 
     # -- per cycle -----------------------------------------------------------------------------
     def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
-        """Send one state to the solver process.
-
-        Args:
-            seq64: the state's unwrapped sequence number.
-            meas: the state, with its road preview if any.
-            budget: s of solver time.
-            now: monotonic s of the send.
-
-        Returns:
-            The request id.
+        """Send one state to the solver process (arguments and result as ``Worker.request``).
 
         Raises:
             OSError, ValueError: the solver's pipe is gone.

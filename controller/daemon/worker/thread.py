@@ -202,17 +202,8 @@ class ThreadWorker(RequestLedger):
 
     # -- per cycle -----------------------------------------------------------------------------
     def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
-        """Hand one state to the solver thread; an older one not started yet is answered SKIPPED.
-
-        Args:
-            seq64: the state's unwrapped sequence number.
-            meas: the state, with its road preview if any.
-            budget: s of solver time.
-            now: monotonic s of the request.
-
-        Returns:
-            The request id.
-        """
+        """Hand one state to the solver thread (as ``Worker.request``); an older one not
+        started yet is answered SKIPPED."""
         rid = self._new_id()
         req = (rid, seq64, float(meas.t), float(meas.speed), budget,
                np.array(meas.x, dtype=float), meas.preview)  # (a RoadPreview is immutable)
