@@ -212,19 +212,8 @@ class SolverWorker(RequestLedger):
 
     def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
              spin: float = 0.0) -> Answer | None:
-        """The answer to request ``rid`` if it arrives before ``deadline``.
-
-        Answers to other requests read meanwhile are dropped as late.
-
-        Args:
-            rid: the id :meth:`request` returned.
-            deadline: monotonic s, on ``clock``.
-            clock: dates the answers read (Answer.received).
-            spin: s to poll without sleeping first (cuts the wake-up latency).
-
-        Returns:
-            The Answer; None if it did not come by ``deadline`` or the pipe is gone.
-        """
+        """``Worker.wait``: the answer to ``rid`` by ``deadline``, polled for ``spin`` s first
+        (None also when the pipe is gone)."""
         if self._conn is None:
             return None
         fd = self._conn.fileno()

@@ -218,19 +218,8 @@ class ThreadWorker(RequestLedger):
 
     def wait(self, rid: int, deadline: float, clock: Clock = time.monotonic,
              spin: float = 0.0) -> Answer | None:
-        """The answer to request ``rid`` if it arrives before ``deadline``.
-
-        Answers to other requests read meanwhile are dropped as late.
-
-        Args:
-            rid: the id :meth:`request` returned.
-            deadline: monotonic s, on ``clock``.
-            clock: dates the answers read (Answer.received).
-            spin: ignored: spinning would hold the GIL the solver thread needs.
-
-        Returns:
-            The Answer; None if it did not come by ``deadline``.
-        """
+        """``Worker.wait``: the answer to ``rid`` by ``deadline``; ``spin`` is ignored (spinning
+        would hold the GIL the solver thread needs)."""
         while True:
             with self._cv:
                 while not self._answers:
