@@ -82,10 +82,10 @@ def _builders() -> dict[str, Callable[..., Controller]]:
 
 # The grids of the main gains: ratio = gain / passive damping (15 kNs/m), cp = parallel passive
 # damping / passive damping, f_cross = alpha / 2 pi in Hz, c_high_frac = c_high / region c_max.
-# Rounds 1-2 (docs/baselines.md) used smaller grids whose optima sat on the edges; these extend
-# them (q_zacc: clipped LQ's Q_zc_ddot, the MPC's own Table 3.1 knob, 18 = Table B.1; lag: 1 =
-# the design model with the damper-lag state, rounds 4-5; for SH-ADD: the acceleration predicted
-# with the lag-estimated applied force, acc_source="model-lag", round 6).
+# The grids reach past every optimum found so far, so none sits on an edge (q_zacc: clipped
+# LQ's Q_zc_ddot, the MPC's own Table 3.1 knob, 18 = Table B.1; lag: 1 = the design model with
+# the damper-lag state; for SH-ADD: the acceleration predicted with the lag-estimated applied
+# force, acc_source="model-lag"). The tuning history is in docs/baselines.md.
 GRIDS: dict[str, dict[str, tuple[float, ...]]] = {
     "skyhook": {"ratio": (2.0, 3.0, 4.0, 6.0, 8.0, 12.0), "cp": (0.0, 0.2, 0.4)},
     "groundhook": {"ratio": (1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0),

@@ -91,7 +91,7 @@ def audit_soak_log(cfg: SoakConfig, log_path: Path, rep: dict[str, Any],
     """The soak's bus-log audit in bounded memory (hil.audit.StreamAudit): the audit, and
     latency and period of the answers after the warm-up; fills in the solver kills'
     recovery. The log of a 60-min soak has 4.4 M frames: holding a record per frame filled
-    UML's 3 GB (session 7). ``active_after``: fed every command record (first ACTIVE after
+    UML's 3 GB. ``active_after``: fed every command record (first ACTIVE after
     each of its times)."""
     from hil.audit import DurationHistogram, Periods, StreamAudit, stream_log
 
