@@ -150,10 +150,9 @@ class InteriorPointSolver:
         return A, b
 
     def solve(self, qp: QpData, time_budget_s: float | None = None) -> SolveResult:
-        """Algorithm 2 on one cycle's QP from its strictly feasible U0.
+        """Algorithm 2 on one cycle's QP (MpcFormulation.qp) from its strictly feasible U0.
 
         Args:
-            qp: the cycle's QP (MpcFormulation.qp).
             time_budget_s: wall time, s; when it runs out the current (feasible) iterate is
                 returned with status 'budget' (None: no limit).
 
