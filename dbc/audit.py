@@ -73,11 +73,18 @@ class LogFrames:
     other frames are checked and counted; ``stats()`` and ``e2e_errors()`` give the counts.
     Memory is bounded (the receivers' per-message history), so a log of any length streams."""
 
-    def __init__(self, codec: Codec | None = None) -> None:
+    def __init__(self, codec: Codec | None = None, max_spread: float | None = None) -> None:
+        """``max_spread``: s, the widest spread of one cycle's frames (default the receivers'
+        10 periods; a lockstep run's, where the plant may be held between two frames, is the
+        daemon's own, controller.daemon.loop_base.LOCKSTEP_MAX_SPREAD)."""
         self.codec = codec or default_codec()
         self._states = StateReceiver(self.codec)
         self._others = FrameReceiver(self.codec)
         self._sensors = SensorAssembler(self.codec)
+        if max_spread is not None:
+            if not max_spread > 0:
+                raise ValueError(f"max_spread must be > 0 s, got {max_spread!r}")
+            self._states.max_spread = self._sensors.max_spread = float(max_spread)
         self._sensor_names = frozenset((*dbm.SENSOR_MESSAGES, dbm.SPEED_MESSAGE))
 
     def feed(self, msg: can.Message) -> TruckStateFrame | tuple[DamperCommand, E2EStatus] | None:

@@ -67,7 +67,8 @@ class StreamAudit:
                  max_age: float = ALIAS_CYCLES * dbm.CYCLE, tolerance: float | None = None,
                  max_lag: float = 0.5, lag: float | None = STREAM_LAG_S,
                  keep_records: bool = False, exact: bool = False,
-                 on_record: Callable[[Record], None] | None = None) -> None:
+                 on_record: Callable[[Record], None] | None = None,
+                 max_spread: float | None = None) -> None:
         if region is None:
             from plant.params import load_params
 
@@ -80,7 +81,7 @@ class StreamAudit:
         self.lag = None if lag is None else float(lag)
         self.keep_records = keep_records
         self.on_record = on_record
-        self.frames = LogFrames(self.codec)
+        self.frames = LogFrames(self.codec, max_spread)
         self.tally = RecordTally(self.tol, exact=exact)
         self.records: list[Record] = []
         self.state_times = array("d")
@@ -333,7 +334,8 @@ class StreamAudit:
 
 def audit_messages(messages: Iterable[can.Message], region: PassivityRegion | None = None,
                    codec: Codec | None = None, max_age: float = ALIAS_CYCLES * dbm.CYCLE,
-                   tolerance: float | None = None, max_lag: float = 0.5) -> AuditResult:
+                   tolerance: float | None = None, max_lag: float = 0.5,
+                   max_spread: float | None = None) -> AuditResult:
     """Audit a sequence of frames (file order), every record kept, exact percentiles, the
     answer order resolved over the whole log. region: the truck's damper passivity region
     (default: the loaded truck's parameter file). ``StreamAudit`` is the same audit in
@@ -357,9 +359,10 @@ def audit_messages(messages: Iterable[can.Message], region: PassivityRegion | No
 
     Only commands with an in-sequence E2E counter (OK, OK_SOME_LOST) take part in the order
     argument: a repeated or out-of-sequence frame (a copy, a replay) is matched to the newest
-    state of its sequence and checked, but does not move the others."""
+    state of its sequence and checked, but does not move the others. ``max_spread``: s, the
+    widest spread of one state's frames (LogFrames; None: the receivers' default)."""
     audit = StreamAudit(region, codec, max_age=max_age, tolerance=tolerance, max_lag=max_lag,
-                        lag=None, keep_records=True, exact=True)
+                        lag=None, keep_records=True, exact=True, max_spread=max_spread)
     for msg in messages:
         audit.feed(msg)
     return audit.finish()

@@ -618,3 +618,43 @@ def test_failsafe_requests_answer_no_state(mode):
     assert s["failsafe_frames"] == 1 and s["modes"][mode.name] == 1
     assert s["answers"] == 99 and s["unanswered_states"] == 1
     assert s["non_passive"] == 0 and s["unmatched_commands"] == 0
+
+
+def test_a_state_held_between_two_of_its_frames_is_one_state_with_the_lockstep_spread():
+    """Lockstep: the plant may be held between two frames of a state (the machine stopped it
+    for 60 ms). The default receiver spread (10 periods) splits that state and its answer goes
+    out of order; with the daemon's lockstep spread (hil.rig passes it) it is one state,
+    answered in order, as the daemon saw it."""
+    from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
+
+    def t_of(k):
+        return 1.7e9 + k * dbm.CYCLE + (0.06 if k > 20 else 0.0)
+
+    def t_cmd(k, done):  # state 20 answered after its last frames, as in lockstep
+        return done + 6e-4 + (0.06 if k == 20 else 0.0)
+
+    msgs, truth = synth(40, t_of=t_of, t_cmd=t_cmd)
+    for m in msgs:  # state 20's last two frames after the stop
+        if m.arbitration_id != dbm.ID_COMMAND and 1.7e9 + 20 * dbm.CYCLE + 6e-4 < \
+                m.timestamp < 1.7e9 + 21 * dbm.CYCLE:
+            m.timestamp += 0.06
+    msgs.sort(key=lambda m: m.timestamp)
+    window = 1.0  # the rig's lockstep matching window (2 x lockstep_wait)
+    split = audit_messages(msgs, max_age=window).summary
+    assert split["states"] == 39 and split["out_of_order_commands"] == 1, split
+    res = audit_messages(msgs, max_age=window, max_spread=LOCKSTEP_MAX_SPREAD)
+    a = res.summary
+    assert a["states"] == a["answers"] == 40 and a["out_of_order_commands"] == 0, a
+    good, bad = attributed(res, truth)
+    assert len(good) == 40 and not bad
+    # the rig's audit of a lockstep run takes that spread (and of a real-time run the default)
+    from types import SimpleNamespace
+
+    from hil.rig import _audit_run
+    from plant.params import load_params
+
+    cfg = SimpleNamespace(period=dbm.CYCLE, lockstep_wait=window / 2)
+    assert _audit_run(msgs, load_params(), "lockstep", cfg).summary["states"] == 40
+    assert _audit_run(msgs, load_params(), "realtime", cfg).summary["states"] == 39
+    with pytest.raises(ValueError, match="max_spread"):
+        audit_messages(msgs, max_spread=0.0)

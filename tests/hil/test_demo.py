@@ -30,7 +30,8 @@ def road(duration: float, settle: float = 0.5):
 
 
 def _count_mismatch(run) -> str:
-    """What a failed count check shows (seen twice in UML: 501 answers, 500 states, 500 sent):
+    """What a failed count check shows (e.g. 501 answers, 500 states: the log audit split a
+    state's frames, which hil/rig.py's lockstep spread prevents; tests/hil/test_audit.py):
     the audit's odd records (ambiguous, out of order), the log's first and last frames, the
     node's counters and its commands that are not a single answer."""
     a = run.audit.summary
