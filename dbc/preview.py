@@ -29,7 +29,7 @@ import numpy as np
 from dbc import database as dbm
 from dbc.codec import Codec, SignalRangeError, _Group, _message
 from dbc.e2e import COUNTER_MODULUS
-from dbc.receiver import FrameResult
+from dbc.receiver import FrameResult, join_cycle
 from plant.preview import PreviewParams, RoadPreview
 
 POINTS: tuple[tuple[int, ...], ...] = ((0, 1), (2, 3, 4), (5, 6, 7), (8, 9, 10))
@@ -199,9 +199,7 @@ class PreviewAssembler:
             self._pending[slot] = (counter, res.values, res.timestamp)
             if len(self._pending) < len(self._slot):
                 return None
-            vals = np.array([v for i in range(len(self._slot)) for v in self._pending[i][1]])
-            ts = max(p[2] for p in self._pending.values())
-            self._pending.clear()
+            vals, ts = join_cycle(self._pending)
             try:
                 prof = self.pc.decode_values(vals, counter, ts)
             except ValueError as exc:

@@ -42,6 +42,15 @@ def cycle_break(pending_counter: int, pending_ts: float, counter: int, ts: float
     return None
 
 
+def join_cycle(pending: dict[int, tuple[int, list[float], float]]) -> tuple[np.ndarray, float]:
+    """A completed multi-frame cycle (slot -> (counter, values, bus time)): the values of every
+    slot in slot order, and the bus time of its latest frame (s). Empties ``pending``."""
+    vals = np.array([v for i in range(len(pending)) for v in pending[i][1]])
+    ts = max(p[2] for p in pending.values())
+    pending.clear()
+    return vals, ts
+
+
 @dataclass
 class FrameResult:
     """Verdict on one frame. values: physical signal values (layout order) when decoded."""
@@ -212,9 +221,7 @@ class StateReceiver(FrameReceiver):
             self._pending[slot] = (counter, res.values, res.timestamp)
             if len(self._pending) < len(self._slot):
                 return None
-            vals = np.array([v for i in range(len(self._slot)) for v in self._pending[i][1]])
-            ts = max(p[2] for p in self._pending.values())
-            self._pending.clear()
+            vals, ts = join_cycle(self._pending)
             self.completed += 1
             return self.codec._state_from_values(vals, counter, ts)
         except Exception:  # noqa: BLE001 - never raise into the control loop

@@ -183,15 +183,19 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+def _entries(results: Mapping[str, Any], controller: str):
+    """(load case, entry) of ``controller`` for every load case that has it, in table order."""
+    for scen in _ordered(results):
+        entry = results[scen].get(controller)
+        if entry is not None:
+            yield scen, entry
+
+
 def format_change_table(results: Mapping[str, Any], controller: str, kind: str = "rms") -> str:
     """Thesis Table 4.1 (kind='rms') or 4.2 (kind='ma'): % change vs passive per load case."""
     cols = RMS_COLUMNS if kind == "rms" else MA_COLUMNS
-    rows = []
-    for scen in _ordered(results):
-        entry = results[scen].get(controller)
-        if entry is None:
-            continue
-        rows.append([scen] + [_fmt_change(entry, k, i) for _, k, i in cols])
+    rows = [[scen] + [_fmt_change(entry, k, i) for _, k, i in cols]
+            for scen, entry in _entries(results, controller)]
     title = (f"Percentage change in {'RMS' if kind == 'rms' else 'MA (maximum absolute)'} values, "
              f"{controller} vs passive ({DASH}: not applicable, passive value is zero)")
     return title + "\n" + _table(["Scenario"] + [h for h, _, _ in cols], rows)
@@ -202,10 +206,7 @@ def format_metrics_table(results: Mapping[str, Any], controller: str = PASSIVE,
     """Absolute metric values (SI) of one controller for every load case."""
     cols = RMS_COLUMNS if kind == "rms" else MA_COLUMNS
     rows = []
-    for scen in _ordered(results):
-        entry = results[scen].get(controller)
-        if entry is None:
-            continue
+    for scen, entry in _entries(results, controller):
         m = entry["metrics"]
         rows.append([scen] + [_fmt_abs(_cell(m, k, i), k) for _, k, i in cols]
                     + [_fmt_abs(m.get("rattle_margin_min")),
