@@ -117,8 +117,16 @@ LATE_SEND = Decision(CommandMode.FALLBACK_DEADLINE_MISS, Forces.PASSIVE, "deadli
 
 
 def degraded_mode(mode: W.Mode, kinds: tuple[str, ...] | list[str]) -> CommandMode:
-    """The passive command's mode outside ACTIVE: latched fault, fail-safe, stale input (only
-    sequence/timing faults), bad input (any content fault), or recovering (no fault)."""
+    """The passive command's mode outside ACTIVE (rule 2).
+
+    Args:
+        mode: the watchdog's mode.
+        kinds: the watchdog's faults on the state (InputWatchdog.last_kinds).
+
+    Returns:
+        FAULT_LATCHED, FAILSAFE_NO_INPUT, FALLBACK_STALE_INPUT (only sequence/timing faults,
+        STALE_KINDS), FALLBACK_BAD_INPUT (any content fault) or FALLBACK_RECOVERING (none).
+    """
     if mode in _WATCHDOG_MODE_TO_COMMAND:
         return _WATCHDOG_MODE_TO_COMMAND[mode]
     if not kinds:
@@ -141,8 +149,9 @@ _CHECKED, _PASSIVE = Forces.CHECKED, Forces.PASSIVE
 
 
 def in_alias_window(age: float, alias_age: float) -> bool:
-    """Rule 4: a command may go out for a state of ``age`` s only while it is younger than the
-    alias window ``alias_age`` (dbc/sequence.py ANSWER_CYCLES periods; inf for lockstep)."""
+    """Rule 4: True while a state of ``age`` s is younger than the alias window ``alias_age``
+    s (dbc/sequence.py ANSWER_CYCLES periods; inf for lockstep): only then may a command go
+    out for it."""
     return age < alias_age
 
 
@@ -164,8 +173,16 @@ def _skipped(i: CycleInputs, send: bool) -> Decision:
 
 
 def decide(i: CycleInputs) -> Decision:
-    """The command for one state (rules 1-4 of the module docstring; rule 5 is the send's:
-    :func:`solver_forces_late`)."""
+    """The command for one state by rules 1-4 of the module docstring (rule 5 is the send's:
+    :func:`solver_forces_late`).
+
+    Returns:
+        The Decision: mode on the wire, force vector, fallback reason, whether it is sent.
+
+    Raises:
+        ValueError: ``i.skipped`` is not a skip reason, or an ACTIVE state with a solver has
+            the outcome NOT_ASKED.
+    """
     send = in_alias_window(i.age, i.alias_age)  # rule 4
     if i.skipped:
         return _skipped(i, send)
@@ -189,7 +206,11 @@ def decide(i: CycleInputs) -> Decision:
 
 def failsafe_mode(cause: str) -> CommandMode:
     """A fail-safe frame's mode by the watchdog's failsafe_cause: FAILSAFE_INVALID_INPUT while
-    state input arrives that is not valid, FAILSAFE_NO_INPUT when none arrives."""
+    state input arrives that is not valid, FAILSAFE_NO_INPUT when none arrives.
+
+    Raises:
+        ValueError: ``cause`` is neither watchdog.NO_INPUT nor watchdog.INVALID_INPUT.
+    """
     try:
         return _FAILSAFE_MODE[cause]
     except KeyError:

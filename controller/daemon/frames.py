@@ -19,8 +19,8 @@ class FrameMixin(LoopBase):
     """Frames in: batches, frame events, the states of a batch to the cycle."""
 
     def on_frame_event(self, ev: FrameEvent, now: float) -> None:
-        """A frame fault, a foreign status frame or our own id from elsewhere: counted, and
-        the faults and the own id told to the watchdog."""
+        """A frame fault, a foreign status frame or our own id from elsewhere at ``now``
+        (monotonic s): counted, and the faults and the own id told to the watchdog."""
         if ev.kind == "unknown_id":
             self.stats.unknown_frames += 1
             return
@@ -40,16 +40,24 @@ class FrameMixin(LoopBase):
         self._mode_changed(before)
 
     def on_frame(self, msg: can.Message) -> None:
+        """One frame as a batch of one (:meth:`on_frames`), read now."""
         self.on_frames([msg])
 
     def on_frames(self, batch: list[can.Message], now: float | None = None) -> None:
         """Feed every frame read in one go; of the states they complete only the newest is a
-        cycle (solved): the older ones are skipped as superseded (input fault stale) and, with
-        fewer than ANSWER_CYCLES newer states read, answered at once with a passive fallback;
-        with more, left unanswered (after a backlog or a burst from the sender the 4-bit
-        state_seq could otherwise alias). ``now``: when the
-        batch was read (monotonic s; default: now), the local receive time of all its frames
-        (one clock read per batch, not per frame: a read costs ~8-20 us inside UML)."""
+        cycle (solved).
+
+        The older ones are skipped as superseded (input fault stale) and, with fewer than
+        ANSWER_CYCLES newer states read, answered at once with a passive fallback; with more,
+        left unanswered (after a backlog or a burst from the sender the 4-bit state_seq could
+        otherwise alias).
+
+        Args:
+            batch: the frames in the order read.
+            now: monotonic s, when the batch was read (default: now), the local receive time
+                of all its frames (one clock read per batch, not per frame: a read costs
+                ~8-20 us inside UML).
+        """
         t_read = self.clock() if now is None else now
         events: list[StateEvent | FrameEvent] = []
         for msg in batch:

@@ -17,6 +17,14 @@ LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}
 
 
 class JsonLog:
+    """JSON-lines log written by its own daemon thread.
+
+    Args:
+        level: the lowest level written, a LEVELS key.
+        stream: default sys.stderr.
+        name: the records' ``logger`` field.
+    """
+
     def __init__(self, level: str = "info", stream: TextIO | None = None,
                  name: str = "truck-hil-controller") -> None:
         self.threshold = LEVELS[level]
@@ -32,11 +40,18 @@ class JsonLog:
         return self._thread.native_id
 
     def emit(self, level: str, event: str, **fields: Any) -> None:
-        """Queue one record (cheap; safe inside the cycle)."""
+        """Queue one record (cheap; safe inside the cycle).
+
+        Args:
+            level: a LEVELS key (below the threshold: dropped).
+            event: the record's ``event`` field.
+            fields: more fields (JSON, anything else as str()).
+        """
         if LEVELS[level] >= self.threshold:
             self._q.put((time.time(), level, event, fields))
 
     def _run(self) -> None:
+        """The logger thread: format and write records until the None of :meth:`close`."""
         while True:
             item = self._q.get()
             if item is None:
@@ -51,6 +66,6 @@ class JsonLog:
                 pass
 
     def close(self, timeout: float = 2.0) -> None:
-        """Flush everything queued and stop the thread."""
+        """Flush everything queued and stop the thread (waiting at most ``timeout`` s)."""
         self._q.put(None)
         self._thread.join(timeout)

@@ -94,14 +94,18 @@ class ControlLoop(RunMixin, SkipMixin, WorkerMixin):
     # -- one cycle ----------------------------------------------------------------------------
     def on_state(self, ev: StateEvent, superseded: bool = False, newer: int = 0) -> None:
         """One complete state: a cycle, unless it is stale (older than timing.max_state_age
-        at pick-up) or superseded (a newer state was read in the same batch). ``newer``: the
-        sequence steps from it to the newest state of its batch (0 for the newest).
+        at pick-up) or superseded.
 
         The cycle in four steps: :meth:`_admit` (skip or check the state, the watchdog's
         verdict), :meth:`_decide` (the facts -- in ACTIVE the solver's answer through the
         safety layer -- and the command they decide: controller/daemon/decision.py),
         :meth:`_transmit` (the send, unless the state is as old as the alias window) and
-        :meth:`_account` (bookkeeping only, after the send)."""
+        :meth:`_account` (bookkeeping only, after the send).
+
+        Args:
+            superseded: a newer state was read in the same batch.
+            newer: sequence steps from it to the newest state of its batch (0: the newest).
+        """
         cy = self._admit(ev, superseded, newer)
         if cy is None:
             return

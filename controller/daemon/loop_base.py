@@ -35,7 +35,15 @@ LOCKSTEP_MAX_SPREAD = 1.0  # s, a lockstep state's frame spread (DbcWire.set_max
 
 
 class LoopBase:
-    """Owns the bus, the wire, the worker handle, the safety model and the watchdog."""
+    """Owns the bus, the wire, the worker handle, the safety model and the watchdog.
+
+    Args:
+        cfg: the daemon's config (safety, watchdog, plausibility, timing, testing, ...).
+        worker: the solver executor (None: no solver, the passive law only).
+        params: the truck (the dampers' region and limits, the rattle space).
+        log: the structured log (inside a cycle records are only queued).
+        clock: monotonic s.
+    """
 
     def __init__(self, cfg: DaemonConfig, bus: can.BusABC, wire: Wire,
                  worker: Worker | None,
@@ -130,6 +138,7 @@ class LoopBase:
 
     # -- shared helpers ---------------------------------------------------------------------
     def request_stop(self, reason: str = "signal") -> None:
+        """Stop the run loop after its pass; the first ``reason`` is the summary's stop_reason."""
         self._stop = True
         self.stop_reason = self.stop_reason or reason
 
@@ -156,6 +165,7 @@ class LoopBase:
         return self.wire.encode_command(forces, mode, seq, counter)
 
     def _send(self, msg: can.Message) -> bool:
+        """Put a whitelisted frame on the bus; False (counted) if blocked or the send failed."""
         if not self.safety.tx_allowed(msg.arbitration_id, msg.dlc, msg.is_extended_id):
             self.stats.tx_blocked += 1
             return False
@@ -212,5 +222,5 @@ class LoopBase:
         return ", ".join(f"sensor {c} {k}" for c, k in self._sensors_now)
 
     def on_state(self, ev: StateEvent, superseded: bool = False, newer: int = 0) -> None:
-        """One complete state (the cycle: controller/daemon/loop.py ControlLoop.on_state)."""
+        """One complete state: the cycle (``ControlLoop.on_state``, controller/daemon/loop.py)."""
         raise NotImplementedError

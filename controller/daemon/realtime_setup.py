@@ -20,7 +20,11 @@ class RealtimeReport:
 
 
 def setup_realtime(cfg: DaemonConfig) -> RealtimeReport:
-    """SCHED_FIFO / affinity for the calling thread (skipped with a warning when denied)."""
+    """SCHED_FIFO / affinity for the calling thread (skipped with a warning when denied).
+
+    Returns:
+        What was granted (SCHED_FIFO, the CPUs now allowed) and the warnings.
+    """
     rt = cfg.realtime
     warnings = []
     fifo = False

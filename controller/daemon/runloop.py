@@ -30,13 +30,22 @@ MAX_BATCH = 256  # frames read from the bus before they are handled (about 50 st
 
 def wake_at(now: float, mode: W.Mode, next_status: float, next_failsafe: float | None,
             state_timeout_at: float) -> float:
-    """When the run loop must next be back from waiting for a frame (monotonic s): the next
-    status frame, the next fail-safe frame (in FAILSAFE), and the watchdog's state timeout
-    (``state_timeout_at``: the last valid state + watchdog.state_timeout) while it is still
-    ahead and can still fire, i.e. not in FAILSAFE (already timed out) or FAULT (latched: the
-    watchdog never times out from there). A moment already past is no reason to wake: the
-    loop's tick at ``now`` has dealt with it (a past one kept would make every wait 0 s: a
-    busy loop, at SCHED_FIFO a CPU taken from everything below the daemon)."""
+    """When the run loop must next be back from waiting for a frame.
+
+    The next status frame, the next fail-safe frame (in FAILSAFE), and the watchdog's state
+    timeout while it is still ahead and can still fire, i.e. not in FAILSAFE (already timed
+    out) or FAULT (latched: the watchdog never times out from there). A moment already past is
+    no reason to wake: the loop's tick at ``now`` has dealt with it (a past one kept would make
+    every wait 0 s: a busy loop, at SCHED_FIFO a CPU taken from everything below the daemon).
+
+    Args:
+        now, next_status: monotonic s.
+        next_failsafe: monotonic s (None: not in FAILSAFE).
+        state_timeout_at: monotonic s, the last valid state + watchdog.state_timeout.
+
+    Returns:
+        Monotonic s.
+    """
     wake = next_status if next_failsafe is None else min(next_status, next_failsafe)
     if mode not in (W.Mode.FAILSAFE, W.Mode.FAULT) and state_timeout_at > now:
         wake = min(wake, state_timeout_at + 1e-4)
@@ -47,12 +56,14 @@ class RunMixin(FrameMixin):
     """The loop's run, its between-state frames, its shutdown and summary."""
 
     def failsafe_mode(self, now: float) -> CommandMode:
-        """The mode of a fail-safe frame at ``now``: FAILSAFE_INVALID_INPUT while state input
-        arrives that is not valid (the watchdog's failsafe_cause), else FAILSAFE_NO_INPUT."""
+        """The mode of a fail-safe frame at ``now`` (monotonic s): FAILSAFE_INVALID_INPUT while
+        state input arrives that is not valid (the watchdog's failsafe_cause), else
+        FAILSAFE_NO_INPUT."""
         return decision.failsafe_mode(self.wd.failsafe_cause(now))
 
     def send_failsafe(self, mode: CommandMode = CommandMode.FAILSAFE_NO_INPUT) -> None:
-        """Zero forces (passive at any velocity): the damper applies its own fail-safe law."""
+        """Send zero forces in ``mode`` (passive at any velocity): the damper applies its own
+        fail-safe law."""
         zero = np.zeros(N_DAMPERS)
         self.safety.record(zero, self.clock())
         if self._send(self._encode(zero, mode, self._last_seq)):
@@ -79,7 +90,11 @@ class RunMixin(FrameMixin):
             self.stats.status_frames += 1
 
     def run(self) -> dict:
-        """Run until :meth:`request_stop` (signal) or a testing limit; returns the summary."""
+        """Run until :meth:`request_stop` (signal) or a testing limit, then :meth:`shutdown`.
+
+        Returns:
+            :meth:`summary`.
+        """
         cfg = self.cfg
         self.rt = setup_realtime(cfg)
         self._helpers_realtime(True)
@@ -219,7 +234,13 @@ class RunMixin(FrameMixin):
                 realtime.normal_priority(tid)
 
     def summary(self) -> dict:
-        """The run's summary: the statistics, the mode and its transitions, the set-up."""
+        """The run's summary: the statistics, the mode and its transitions, the set-up.
+
+        Returns:
+            ``Stats.summary()`` with mode, stop_reason, watchdog_faults, transitions
+            ("A->B": count), sched_fifo, affinity, executor, deadline_ms and, with a worker,
+            worker_skipped and speculative_discarded.
+        """
         s = self.stats.summary()
         s["mode"] = self.wd.mode.name
         s["stop_reason"] = self.stop_reason

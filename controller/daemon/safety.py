@@ -131,17 +131,28 @@ class SafetyModel:
         return self._bounds_val
 
     def _margin(self, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(4,) N: how far ``u`` lies inside the region at ``v`` (negative: outside)."""
         lo, hi = self._bounds(v)
         return np.minimum(u - lo, hi - u)
 
     def band(self, v: np.ndarray) -> np.ndarray:
-        """(4,) bool: dampers whose velocity sign the estimate cannot tell (check 7)."""
+        """(4,) bool: dampers whose velocity ``v`` (4,) m/s has a sign the estimate cannot
+        tell (check 7)."""
         return np.abs(v) <= self.limits.velocity_deadband if self.limits.velocity_deadband \
             else np.zeros(np.shape(v), dtype=bool)
 
     # -- checks --------------------------------------------------------------------------------
     def violations(self, u_q: np.ndarray, v: np.ndarray, t: float) -> list[str]:
-        """All reasons a quantised command ``u_q`` (4,) fails at velocity ``v`` (4,) at time t."""
+        """All reasons a quantised command fails checks 1-5 and 7 (6 is :meth:`check`'s).
+
+        Args:
+            u_q: (4,) N, FL FR RL RR, as the receiver decodes it.
+            v: (4,) m/s, the damper velocities of the state it answers.
+            t: monotonic s, its send time (check 5).
+
+        Returns:
+            The REASONS it fails, empty if none.
+        """
         reasons: list[str] = []
         if u_q.shape != (N_DAMPERS,):
             return [BAD_SHAPE]
@@ -165,7 +176,11 @@ class SafetyModel:
         return reasons
 
     def passive(self, v: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Quantised passive command at velocity v and whether zeros had to replace some force."""
+        """The passive command at damper velocity ``v`` (4,) m/s (Alg. 1; 0 N in check 7's band).
+
+        Returns:
+            ((4,) N quantised forces, True if the re-check failed and 0 N replaced some).
+        """
         v = np.asarray(v, dtype=float)
         lo, hi = self._bounds(v)
         fmax = self.limits.force_max
@@ -188,10 +203,17 @@ class SafetyModel:
         return u_q, False
 
     def check(self, u: np.ndarray, v: np.ndarray, t: float, active_allowed: bool) -> Verdict:
-        """Check the controller's demand ``u`` for the state with damper velocity ``v`` at time t.
+        """Check the controller's demand and record the result as transmitted (check 5).
 
-        Returns the forces to put on the bus (quantised) and records them as transmitted for
-        the rate check. ``u`` may be anything (None, wrong shape, NaN): it never raises.
+        Args:
+            u: (4,) N, FL FR RL RR; may be anything (None, wrong shape, NaN): never raises.
+            v: (4,) m/s, the damper velocities of the state the demand answers.
+            t: monotonic s, the send time.
+            active_allowed: controller output is allowed now (check 6).
+
+        Returns:
+            The Verdict: the quantised forces to put on the bus (the demand, or the passive
+            replacement) and why it was replaced.
         """
         self.checked += 1
         v = np.asarray(v, dtype=float).reshape(-1)
@@ -224,7 +246,8 @@ class SafetyModel:
         return self._commit(Verdict(p, False, tuple(reasons), zeroed), t)
 
     def passive_command(self, v: np.ndarray, t: float) -> Verdict:
-        """The passive command for velocity v (the fallback path: always allowed, recorded)."""
+        """The passive command for damper velocity ``v`` (4,) m/s at ``t`` (monotonic s), the
+        fallback path: always allowed, recorded for check 5 (zeros if ``v`` is not valid)."""
         v = np.asarray(v, dtype=float).reshape(-1)
         if v.shape != (N_DAMPERS,) or not np.all(np.isfinite(v)):
             self.rejections[BAD_VELOCITY] += 1
@@ -235,25 +258,30 @@ class SafetyModel:
         return self._commit(Verdict(p, False, (), zeroed), t)
 
     def failsafe_command(self, t: float) -> Verdict:
-        """Zero forces: sent with mode FAILSAFE when no state is known ("use your own law")."""
+        """Zero forces at ``t`` (monotonic s): sent with mode FAILSAFE when no state is known
+        ("use your own law")."""
         return self._commit(Verdict(np.zeros(N_DAMPERS), False, ()), t)
 
     def record(self, forces: np.ndarray, t: float) -> None:
-        """Note forces transmitted without :meth:`check` (a pre-computed passive fallback)."""
+        """Note ``forces`` (4,) N transmitted at ``t`` (monotonic s) without :meth:`check` (a
+        pre-computed passive fallback)."""
         self._last_u = np.asarray(forces, dtype=float).copy()
         self._last_t = t
 
     def _commit(self, verdict: Verdict, t: float) -> Verdict:
+        """Record the verdict's forces as transmitted at ``t`` (check 5) and return it."""
         self._last_u = verdict.forces.copy()
         self._last_t = t
         return verdict
 
     def rate_reference(self) -> tuple[np.ndarray | None, float | None]:
-        """The last transmitted command and its time (for :meth:`restore_rate_reference`)."""
+        """The last transmitted command, (4,) N, and its time, monotonic s (None, None: none),
+        for :meth:`restore_rate_reference`."""
         return self._last_u, self._last_t
 
     def restore_rate_reference(self, ref: tuple[np.ndarray | None, float | None]) -> None:
-        """Undo the record of a checked command that was then not transmitted."""
+        """Undo the record of a checked command that was then not transmitted (``ref``: what
+        :meth:`rate_reference` returned before it)."""
         self._last_u, self._last_t = ref
 
     def reset(self) -> None:
@@ -269,21 +297,34 @@ class SafetyModel:
 
 
 def grid_floor(limit: float, step: float) -> float:
-    """The largest multiple of ``step`` that is not above ``limit``: the default force limit on
-    the DBC's force grid (``dampers.f_max`` = 15 500 N on the 16 N grid gives 15 488 N). A force
-    clipped to a limit on the grid decodes as that limit, so it passes ``|u| <= force_max``
-    after quantisation; a limit between two grid points can decode one step above itself."""
+    """The largest multiple of ``step`` (N) not above ``limit`` (N): the default force limit.
+
+    A force clipped to a limit on the DBC's force grid decodes as that limit, so it passes
+    ``|u| <= force_max`` after quantisation; a limit between two grid points can decode one
+    step above itself (``dampers.f_max`` = 15 500 N on the 16 N grid gives 15 488 N).
+
+    Raises:
+        ValueError: ``step`` is not > 0.
+    """
     if not step > 0:
         raise ValueError(f"grid step must be > 0, got {step!r}")
     return math.floor(limit / step) * step
 
 
 def uniform_quantizer(step: float) -> Quantizer:
-    """Round to a grid of ``step`` N centred on 0 (what a signed, zero-offset DBC signal does)."""
+    """Round to a grid of ``step`` N centred on 0 (what a signed, zero-offset DBC signal does).
+
+    Returns:
+        The Quantizer: forces (4,) N to (4,) N on the grid.
+
+    Raises:
+        ValueError: ``step`` is not > 0.
+    """
     if not step > 0:
         raise ValueError(f"quantiser step must be > 0, got {step!r}")
 
     def q(u: np.ndarray) -> np.ndarray:
+        """``u`` N rounded to the grid."""
         return np.round(np.asarray(u, dtype=float) / step) * step
 
     return q

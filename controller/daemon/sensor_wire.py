@@ -78,10 +78,20 @@ def bridge_gap(last_seq: int | None, last_t: float, seq: int, t: float, period: 
 class SensorWire(DbcWire):
     """DbcWire on sensor frames with the estimator in it (module docstring).
 
-    params: the truck the estimator's design model is built on (the daemon's
-    controller.params); sensors: the sensor set (SensorParams; its frame period must be the
-    control period); actuation_delay: s, tau_c; clocked: the bus time is real time (False in
-    lockstep: a silence then says nothing about lost cycles, :func:`bridge_gap`).
+    Args:
+        params: the truck the estimator's design model is built on (the daemon's
+            controller.params).
+        sensors: the sensor set; its frame period must be ``period``.
+        period: s, the control period (timing.period).
+        actuation_delay: s, tau_c, a whole number of periods.
+        monitor: the sensor monitor's thresholds (default MonitorSettings()).
+        settle_cycles: cycles the estimate is not trusted after a sensor fault or a gap.
+        clocked: the bus time is real time (False in lockstep: a silence then says nothing
+            about lost cycles, :func:`bridge_gap`).
+
+    Raises:
+        ValueError: the frame period is not ``period``, the delay not a whole number of
+            periods, or settle_cycles < 0.
     """
 
     def __init__(self, params: TruckParams, sensors: SensorParams, *, period: float,
@@ -130,7 +140,13 @@ class SensorWire(DbcWire):
 
     # -- the loop's side ----------------------------------------------------------------------
     def commanded(self, seq: int, forces: np.ndarray, mode_name: str) -> None:
-        """The loop put a command answering wire state ``seq`` on the bus."""
+        """The loop put a command answering wire state ``seq`` on the bus.
+
+        Args:
+            forces: (4,) N, FL FR RL RR, the command's forces.
+            mode_name: its CommandMode's name (a fail-safe request is not kept: the estimator
+                then takes the fail-safe law).
+        """
         s = int(seq) % self.seq_modulus
         if self._DbcMode[mode_name].requests_failsafe or self._seq_cycle[s] < 0:
             return
@@ -138,10 +154,16 @@ class SensorWire(DbcWire):
         self._sent_at[s] = self._seq_cycle[s]
 
     def cycle_pending(self) -> bool:
+        """As ``DbcWire.cycle_pending``: a sensor cycle is being assembled."""
         return self._open is not None
 
     def sensor_stats(self) -> dict:
-        """The assembler's counts and the monitor's per-sensor fault counts."""
+        """The assembler's counts and the monitor's per-sensor fault counts.
+
+        Returns:
+            The assembler's sensor_stats() with ``faults`` ("channel/kind": count),
+            ``state_frames_ignored``, ``bridged_cycles`` and ``unbridged_gaps``.
+        """
         out = self.sx.sensor_stats()
         out["faults"] = {f"{c}/{k}": n for (c, k), n in sorted(self.monitor.counts.items())}
         out["state_frames_ignored"] = self.state_frames_ignored
@@ -151,12 +173,14 @@ class SensorWire(DbcWire):
 
     # -- the input group's hooks (DbcWire.feed): the sensor frames ------------------------------
     def _is_input(self, name: str) -> bool:
+        """As ``DbcWire._is_input``: a sensor or speed frame (a state frame is counted)."""
         if name in self._state_names:
             self.state_frames_ignored += 1  # a plant sending states: not this wire's input
             return False
         return name in self._input_names
 
     def _opened(self, res) -> bool:
+        """As ``DbcWire._opened``: a sensor frame with a new counter opened a cycle."""
         if res.name == self._speed_name or self._open == res.counter:
             return False
         self._open = res.counter
@@ -195,6 +219,7 @@ class SensorWire(DbcWire):
         return True
 
     def _state_event(self, cyc, t_arrival: float) -> StateEvent:
+        """As ``DbcWire._state_event``, on a sensor cycle: estimate, monitor, settle."""
         self._open = None
         s = int(cyc.seq) % self.seq_modulus
         y = cyc.readings

@@ -75,7 +75,9 @@ class SkipMixin(LoopBase):
     def _skip_stale(self, ev: StateEvent, seq64: int, now: float, age: float,
                     superseded: bool, counted_state: bool = False,
                     answered: bool = False, newer: int = 0) -> None:
-        """``counted_state``: the watchdog already took the state as valid input (an answer
+        """Count and log a skipped state and tell the watchdog (``on_skipped``).
+
+        ``counted_state``: the watchdog already took the state as valid input (an answer
         dropped at the send): only the counts and the hooks. ``answered``: a passive fallback
         went out for it (:meth:`_answer_skipped`): skipped, but not unanswered."""
         st = self.stats

@@ -53,6 +53,7 @@ class WorkerMixin(LoopBase):
         return (Outcome.ERROR if ans.status == ERROR else Outcome.FORCES), ans
 
     def _poll_worker(self) -> bool:
+        """Whether the solver is ready now, without blocking (a WorkerError: logged once, down)."""
         assert self.worker is not None
         try:
             return self.worker.poll_ready(0.0)
@@ -63,6 +64,8 @@ class WorkerMixin(LoopBase):
             return False
 
     def _maybe_restart_worker(self, now: float) -> None:
+        """Between cycles (``now``: monotonic s): drop late answers, reap, and restart a dead or
+        hung solver, at most once per timing.worker_restart_after."""
         w = self.worker
         if w is None:
             return

@@ -62,7 +62,15 @@ class KalmanDesign:
 
 def kalman_gain(Ad: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(K, P) of K.2 by the DARE solver."""
+    """The steady-state gain and prior covariance of K.2 by the DARE solver.
+
+    Args:
+        Ad: (n, n) discrete state matrix; C: (p, n) output matrix.
+        Qd: (n, n) process noise covariance; R: (p, p) reading covariance (SI).
+
+    Returns:
+        (K, P): K (n, p) the gain P C^T (C P C^T + R)^-1, P (n, n) the prior covariance.
+    """
     P = scipy.linalg.solve_discrete_are(Ad.T, C.T, Qd, R)
     P = 0.5 * (P + P.T)
     S = C @ P @ C.T + R
@@ -72,7 +80,14 @@ def kalman_gain(Ad: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: np.ndarray
 
 def design_kalman(model: DesignModel, sensors: SensorModel,
                   settings: EstimatorSettings | None = None) -> KalmanDesign:
-    """Discretise the augmented model and solve K.2."""
+    """Discretise the augmented model (E.1-E.4) at ``settings.dt`` and solve K.2.
+
+    Args:
+        settings: the disturbance model and period (default ``EstimatorSettings()``, 5 ms).
+
+    Returns:
+        The 30-state filter: K.1's matrices, gain, covariances and K.3's F, H.
+    """
     s = settings or EstimatorSettings()
     am = augmented_model(model, sensors, s)
     Ad, Bd, Qd = discretise(am, s.dt)
@@ -98,12 +113,19 @@ class SteadyStateKalman:
         self._y = np.empty(p)
 
     def reset(self, z0: np.ndarray | None = None) -> None:
-        """Start from z0 (default static equilibrium, zero)."""
+        """Start from z0 (30,) SI (default: static equilibrium, zero)."""
         self.z[:] = 0.0 if z0 is None else z0
 
     def update(self, y: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """One cycle of K.3 with readings y (p,) and the command acting since the last call
-        u_prev (4,), N. Returns the (30,) estimate (a view: copy to keep)."""
+        """One cycle of K.3.
+
+        Args:
+            y: (p,) readings of the KF channels, SI (gravity offset included).
+            u_prev: (4,) N, FL FR RL RR, the command acting since the last call.
+
+        Returns:
+            (30,) estimate z, SI (a view: copy to keep).
+        """
         np.subtract(y, self._off, out=self._y)
         np.dot(self._F, self.z, out=self._a)
         np.dot(self._H, u_prev, out=self._b)

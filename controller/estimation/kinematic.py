@@ -112,6 +112,8 @@ class FrontEndSettings:
 
 @dataclass(frozen=True)
 class Constants:
+    """The scalars (SI) and small matrices of F.1-F.6, built by :func:`constants`."""
+
     dt: float
     tau_a: float
     tau_h: float
@@ -132,7 +134,16 @@ class Constants:
 
 def corner_gain(dt: float, tau_a: float, tau_h: float, s: FrontEndSettings
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A, G, L, Hc) of F.1-F.2; L the steady-state Kalman gain (DARE)."""
+    """The per-corner matrices of F.1-F.2, L the steady-state Kalman gain (DARE).
+
+    Args:
+        dt: s, frame period.
+        tau_a, tau_h: s, the accelerometers' and the height sensors' low-pass time constants.
+        s: the noise densities q_v, q_b and the height noise r_h.
+
+    Returns:
+        (A (3, 3), G (3,), L (3,), Hc (3,)) on the corner state [D, V, b].
+    """
     A = np.array([[1.0, dt, -dt * dt / 2.0], [0.0, 1.0, -dt], [0.0, 0.0, 1.0]])
     G = np.array([dt * dt / 2.0, dt, 0.0])
     q = s.q_v**2
@@ -146,7 +157,14 @@ def corner_gain(dt: float, tau_a: float, tau_h: float, s: FrontEndSettings
 
 def constants(model: DesignModel, sensors: SensorModel, settings: FrontEndSettings
               ) -> Constants:
-    """The scalars and small matrices of F.1-F.6 for this design model and sensor set."""
+    """The scalars and small matrices of F.1-F.6 for this design model and sensor set.
+
+    Returns:
+        The Constants at the sensors' frame period (track widths from the model's geometry).
+
+    Raises:
+        ValueError: the chassis and axle accelerometers' low-pass corners differ.
+    """
     dt = sensors.frame_period
     tau_a = float(np.mean(sensors.time_constant[CHASSIS_ACC]))
     tau_a_axle = float(np.mean(sensors.time_constant[AXLE_ACC]))
@@ -180,8 +198,15 @@ def _static_rows(model: DesignModel) -> np.ndarray:
 
 
 def reference_step(c: Constants, f: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """F.1-F.6 written out: (new state (N_FRONT,), replaced entries (N_OUT,)) from the state
-    f (N_FRONT,) and the readings y (N_CHANNELS,). Slow; the matrices are built from it."""
+    """One frame of F.1-F.6 written out (slow; the matrices are built from it).
+
+    Args:
+        f: (N_FRONT,) front-end state.
+        y: (N_CHANNELS,) = (16,) readings, CHANNELS order, SI.
+
+    Returns:
+        (new state (N_FRONT,), the REPLACED entries (N_OUT,) = (12,) SI).
+    """
     f = np.asarray(f, dtype=float)
     out = f.copy()
     a = y[CHASSIS_ACC] - y[AXLE_ACC]
@@ -259,7 +284,15 @@ class KinematicFrontEnd:
         self._started = False
 
     def update(self, y: np.ndarray) -> np.ndarray:
-        """One frame of readings y (16,) (no NaN): returns the REPLACED entries (a view)."""
+        """One frame of F.1-F.6 (as ``reference_step``, by the matrices).
+
+        Args:
+            y: (16,) readings, CHANNELS order, SI, no NaN.
+
+        Returns:
+            (12,) the REPLACED entries: twist, z12, phi12, z34 (m, rad), the four damper
+            velocities (m/s), then the rates of twist, z12, phi12, z34 (a view: copy to keep).
+        """
         if not self._started:  # the state before the first frame: that frame held for ever
             np.dot(self.M0, y, out=self.f)
             self._started = True

@@ -126,7 +126,12 @@ class SensorRows:
 
 
 def sensor_rows(model: DesignModel) -> SensorRows:
-    """The rows of E.3 for the design model (SI)."""
+    """The rows of E.3 for the design model (SI).
+
+    Returns:
+        SensorRows over all 16 channels: C on the 22-state relative state (Eq. 2.10), D on
+        the damper forces, Cr, Crd on the road heights and rates, the gravity offset.
+    """
     sys, Br, Brd = model.absolute(cb=0.0)
     A, Bu = sys.A, sys.B
     g, p = model.geometry, model.params
@@ -134,6 +139,7 @@ def sensor_rows(model: DesignModel) -> SensorRows:
     nx = 2 * N_DOF
 
     def comb(terms: list[tuple[float, int]]) -> tuple[np.ndarray, ...]:
+        """Rows (x, u, r, r') of the sum of k * acceleration of DoF d over ``terms``."""
         rows = [(k * A[N_DOF + d], k * Bu[N_DOF + d], k * Br[N_DOF + d], k * Brd[N_DOF + d])
                 for k, d in terms]
         return tuple(sum((r[i] for r in rows), np.zeros_like(rows[0][i])) for i in range(4))
@@ -170,13 +176,29 @@ def sensor_rows(model: DesignModel) -> SensorRows:
 
 
 def road_intensity(road_class: str, speed: float) -> float:
-    """q_r of E.2, m^2/s (two-sided intensity of the white road rate at speed m/s)."""
+    """q_r of E.2: the two-sided intensity of the white road rate.
+
+    Args:
+        road_class: ISO 8608 class (plant/road.py ``road_class_gd``).
+        speed: m/s.
+
+    Returns:
+        q_r, m^2/s.
+    """
     return 2.0 * math.pi**2 * road_class_gd(road_class) * N0**2 * speed
 
 
 def augmented_model(model: DesignModel, sensors: SensorModel,
                     settings: EstimatorSettings | None = None) -> AugmentedModel:
-    """Build E.1-E.3 for the design model and sensor set."""
+    """Build E.1-E.4 for the design model and sensor set.
+
+    Args:
+        sensors: the sensor set (noise variances, low-pass time constants).
+        settings: default ``EstimatorSettings()``.
+
+    Returns:
+        The continuous 30-state model and its 15 KF-channel outputs (speed left out).
+    """
     s = settings or EstimatorSettings()
     v = s.speed_kmh / 3.6
     tau_r = math.inf if s.n_low is None else 1.0 / (2.0 * math.pi * s.n_low * v)
@@ -222,8 +244,12 @@ def augmented_model(model: DesignModel, sensors: SensorModel,
 
 
 def discretise(am: AugmentedModel, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(Ad, Bd, Qd) at step dt: zero-order hold for u, Van Loan (1978) for the noise,
-    Qd = int_0^dt e^{A s} G Qc G^T e^{A^T s} ds."""
+    """Discretise E.1 at step ``dt`` (s): zero-order hold for u, Van Loan (1978) for the noise,
+    Qd = int_0^dt e^{A s} G Qc G^T e^{A^T s} ds.
+
+    Returns:
+        (Ad (30, 30), Bd (30, 4) on u in N, Qd (30, 30) symmetrised), K.1's matrices.
+    """
     n, m = am.B.shape
     aug = np.zeros((n + m, n + m))
     aug[:n, :n], aug[:n, n:] = am.A, am.B
@@ -238,7 +264,11 @@ def discretise(am: AugmentedModel, dt: float) -> tuple[np.ndarray, np.ndarray, n
 
 
 def typical_scales(am: AugmentedModel) -> tuple[np.ndarray, np.ndarray]:
-    """(state scale (30,), output scale (15,)) for the observability test: 10 mm, 10 mrad,
-    0.1 m/s (rad/s), 1 kN, 10 mm of road; readings by their noise (sqrt R)."""
+    """Typical magnitudes for the observability test (observability.py S and W).
+
+    Returns:
+        (state scale (30,): 10 mm, 10 mrad, 0.1 m/s (rad/s), 1 kN, 10 mm of road;
+        output scale (15,): the readings' noise, sqrt diag R).
+    """
     x = np.array([{"m": 0.01, "rad": 0.01}.get(u, 0.1) for u in STATE_UNITS])
     return np.concatenate([x, np.full(4, 1e3), np.full(4, 0.01)]), np.sqrt(np.diag(am.R))

@@ -135,6 +135,7 @@ class SensorMonitor:
         self.counts: dict[tuple[str, str], int] = {}
 
     def reset(self) -> None:
+        """Forget the frames seen: NIS 0, M.3 back at g, no stuck or rail run (counts kept)."""
         self.nis[:] = 0.0
         self.gravity[:] = np.where(self._vertical, G, 0.0)
         self._g1[:] = self.gravity
@@ -143,9 +144,17 @@ class SensorMonitor:
         self._rail[:] = 0
 
     def usable(self, readings: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out`` = readings with NaN where a reading is beyond its sensor's range or on a
-        rail that is a fault (what the estimator must not use: a clipped accelerometer
-        integrates to a wrong velocity; a NaN reading stands on the prediction)."""
+        """The readings the estimator may use: NaN where a reading is beyond its sensor's range
+        or on a rail that is a fault (a clipped accelerometer integrates to a wrong velocity;
+        a NaN reading stands on the prediction).
+
+        Args:
+            readings: (16,) CHANNELS order, SI.
+            out: (16,) buffer for the result.
+
+        Returns:
+            ``out``.
+        """
         with np.errstate(invalid="ignore"):
             bad = (readings < self._rail_lo) & ~self._rail_lo_ok
             bad |= readings > self._rail_hi
@@ -155,9 +164,16 @@ class SensorMonitor:
 
     def check(self, readings: np.ndarray, innovation: np.ndarray,
               innovation_std: np.ndarray) -> list[tuple[str, str]]:
-        """Judge one frame: readings (16,) CHANNELS order, SI; innovation and its std (15,)
-        in the KF channels (controller/estimation/model.py KF_CHANNELS). Returns the faults
-        standing now as (channel name, kind), in CHANNELS order, and counts them."""
+        """Judge one frame by the rules of the module docstring (M.1-M.3) and count its faults.
+
+        Args:
+            readings: (16,) CHANNELS order, SI (NaN: missing).
+            innovation, innovation_std: (15,) SI, the estimator's innovation and its
+                steady-state std in the KF channels (controller/estimation/model.py).
+
+        Returns:
+            The faults standing now as (channel name, kind), in CHANNELS order.
+        """
         r = readings
         missing = ~np.isfinite(r)
         with np.errstate(invalid="ignore"):

@@ -26,6 +26,7 @@ class Mode:
 
     @property
     def observable(self) -> bool:
+        """The PBH margin is above the test's tolerance (sigma > 0)."""
         return self.sigma > 0.0
 
 
@@ -56,7 +57,19 @@ def _main_states(v: np.ndarray, names: tuple[str, ...], share: float = 0.9
 def observability(A: np.ndarray, C: np.ndarray, names: tuple[str, ...],
                   state_scale: np.ndarray | None = None, output_scale: np.ndarray | None = None,
                   tol: float = 1e-9) -> ObservabilityReport:
-    """PBH test of (A, C) at every distinct eigenvalue (scales default to ones)."""
+    """PBH test of (A, C) at every distinct eigenvalue.
+
+    Args:
+        A: (n, n) continuous state matrix; C: (p, n) output matrix; names: (n,) state names.
+        state_scale, output_scale: S (n,) and W (p,) of the module docstring (default ones).
+        tol: sigma_min / sigma_max at or below which a mode is unobservable.
+
+    Returns:
+        The report: every mode with its margin and main states, the unobservable ones, rank.
+
+    Raises:
+        ValueError: the shapes of A, C and names do not match.
+    """
     n = A.shape[0]
     if A.shape != (n, n) or C.shape[1] != n or len(names) != n:
         raise ValueError(f"observability: A {A.shape}, C {C.shape}, {len(names)} names")

@@ -40,9 +40,14 @@ class OnlineEstimator:
 
     def __init__(self, design: KalmanDesign, front_end: KinematicFrontEnd | None = None,
                  rest: np.ndarray | None = None) -> None:
-        """design: the Kalman filter; front_end: the kinematic front end (None: the filter
-        alone); rest: (16,) the readings at rest, held for a channel missing from the start
-        (default: zero heights, g on the vertical accelerometers, from design.offset)."""
+        """Preallocate one cycle's buffers.
+
+        Args:
+            design: the Kalman filter (K.1-K.3).
+            front_end: the kinematic front end (None: the filter alone).
+            rest: (16,) SI, the readings at rest, held for a channel missing from the start
+                (default: zero heights, g on the vertical accelerometers, from design.offset).
+        """
         self.design = design
         self.front_end = front_end
         self._Ad = np.ascontiguousarray(design.Ad)
@@ -76,9 +81,11 @@ class OnlineEstimator:
         return self._x
 
     def reset(self, z0: np.ndarray | None = None) -> None:
-        """Start again from z0 (default: static equilibrium). The first frame after a reset is
-        taken as a correction of the equilibrium, without a predict step (and starts the front
-        end at its steady state)."""
+        """Start again from z0 (30,) SI (default: static equilibrium).
+
+        The first frame after a reset is taken as a correction of the equilibrium, without a
+        predict step (and starts the front end at its steady state).
+        """
         self.z[:] = 0.0 if z0 is None else z0
         self._x[:] = self.z[I_X]
         self.innovation[:] = 0.0
@@ -88,8 +95,15 @@ class OnlineEstimator:
         self._started = False
 
     def update(self, readings: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """One cycle: readings (16,) (NaN = missing), u_prev (4,) N the command acting since
-        the previous frame. Returns the (22,) estimate (a view: copy to keep)."""
+        """One cycle: predict, innovation, correct (K.3), then any front end (F.1-F.6).
+
+        Args:
+            readings: (16,) CHANNELS order, SI (NaN: missing).
+            u_prev: (4,) N, FL FR RL RR, the command acting since the previous frame.
+
+        Returns:
+            (22,) state estimate, STATE_NAMES order, SI (a view: copy to keep).
+        """
         np.take(readings, self._ch, out=self._y)
         self._y -= self._off
         if self._started:
@@ -113,11 +127,16 @@ class OnlineEstimator:
         return self._x
 
     def tables(self) -> dict[str, np.ndarray]:
-        """What one ``update`` runs, as data (copies), for the generated C
-        (controller/codegen/export.py ``export_estimator``): the channel selection and offset,
-        the four Kalman maps Ad, Bd, C, K, the readings held at a reset, the innovation
-        standard deviations and, with the front end, its maps M0 (first frame), Af, Bf, Cf, Df
-        and the 22-state entries it replaces. x is z's first 22 entries (I_X)."""
+        """What one ``update`` runs, as data, for the generated C
+        (controller/codegen/export.py ``export_estimator``).
+
+        Returns:
+            Copies by name: ``channels`` (15,) and ``offset`` (15,) the KF channel selection
+            and gravity offset; ``Ad``, ``Bd``, ``C``, ``K`` the Kalman maps; ``rest`` (16,)
+            the readings held at a reset; ``innovation_std`` (15,); with the front end its
+            maps ``M0`` (first frame), ``Af``, ``Bf``, ``Cf``, ``Df`` and ``replaced`` (12,),
+            the 22-state entries it sets. x is z's first 22 entries (I_X).
+        """
         t = {"channels": self._ch.copy(), "offset": self._off.copy(), "Ad": self._Ad.copy(),
              "Bd": self._Bd.copy(), "C": self._C.copy(), "K": self._K.copy(),
              "rest": self._rest.copy(), "innovation_std": self.innovation_std.copy()}
@@ -129,16 +148,23 @@ class OnlineEstimator:
 
     @staticmethod
     def speed(readings: np.ndarray) -> float:
-        """The speed channel, m/s (passed through, not filtered)."""
+        """The speed channel of ``readings`` (16,), m/s (passed through, not filtered)."""
         return float(readings[SPEED])
 
 
 def make_estimator(params: TruckParams, sensors: SensorParams | None = None,
                    settings: EstimatorSettings | None = None) -> tuple[OnlineEstimator,
                                                                        SensorModel]:
-    """The daemon's estimator for the design model of ``params`` and the sensor set
-    (default plant/params/sensors.yaml); settings default to the frame period (and the
-    kinematic front end, ``EstimatorSettings.front_end``)."""
+    """The daemon's estimator for the design model of ``params`` and a sensor set.
+
+    Args:
+        sensors: default plant/params/sensors.yaml.
+        settings: default ``EstimatorSettings`` at the sensors' frame period (with the
+            kinematic front end, ``EstimatorSettings.front_end``).
+
+    Returns:
+        (the estimator, the SensorModel of the sensor set).
+    """
     sp = sensors or load_sensors()
     sm = SensorModel.from_params(sp)
     s = settings or EstimatorSettings(dt=sm.frame_period)

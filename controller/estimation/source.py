@@ -33,8 +33,11 @@ from plant.truck import TruckPlant
 class EstimatedStateSource:
     """The controller sees the Kalman estimate instead of the plant's 22 true states.
 
-    design: the design model's TruckParams (default: the plant's); sensors: SensorParams
-    (default plant/params/sensors.yaml); seed: the sensor noise and biases.
+    Args:
+        design: the design model's TruckParams (default: the plant's, ``params``).
+        sensors: SensorParams (default plant/params/sensors.yaml).
+        seed: of the sensor noise and biases.
+        settings: the estimator's (default: ``make_estimator``'s).
     """
 
     def __init__(self, params: TruckParams, *, design: TruckParams | None = None,
@@ -52,8 +55,16 @@ class EstimatedStateSource:
     # -- hooks of hil.offline.run_closed_loop --------------------------------------------------
     def start(self, plant: TruckPlant, excitation: Excitation, h: float, n_ctrl: int,
               n_delay: int) -> None:
-        """A new run: plant, its excitation, plant step h (s) between sample() calls, control
-        period and actuation delay in excitation samples."""
+        """A new run (``StateSource.start``): reset the estimator and the logs.
+
+        Args:
+            h: s, plant step between ``sample`` calls.
+            n_ctrl, n_delay: control period and actuation delay in excitation samples.
+
+        Raises:
+            ValueError: the control period is not the filter's dt, or the delay not a whole
+                number of control periods.
+        """
         dt_ctrl = n_ctrl * excitation.dt
         if abs(dt_ctrl - self.kalman_design.dt) > 1e-9 or n_delay % n_ctrl:
             raise ValueError(f"estimated states need dt_ctrl = {self.kalman_design.dt:g} s (got "
@@ -74,12 +85,20 @@ class EstimatedStateSource:
         self.log_read: list[np.ndarray] = []
 
     def sample(self, k: int, s: np.ndarray) -> None:
-        """Plant state s at sample k (every integration point)."""
+        """Feed the true sensor quantities of plant state ``s`` at sample k (every integration
+        point) into the sensors' low-pass."""
         self.stream.push(true_signals(self.plant, s[None], self.rows[k][None],
                                       self.signal_rows)[0])
 
     def measure(self, k: int, meas: Measurement) -> Measurement:
-        """The Measurement the controller gets at control instant k (meas: the true one)."""
+        """One frame of readings through the estimator at control instant (sample) k.
+
+        Args:
+            meas: the true Measurement (its t and seq are kept).
+
+        Returns:
+            The Measurement the controller gets: x the (22,) estimate, speed the reading, m/s.
+        """
         y = self.stream.read()
         u = self._acting_command(k - self.n_ctrl)
         x_hat = self.estimator.update(y, u).copy()
@@ -90,12 +109,18 @@ class EstimatedStateSource:
         return Measurement(t=meas.t, x=x_hat, speed=float(y[SPEED]), seq=meas.seq)
 
     def commanded(self, k: int, cmd: np.ndarray | None) -> None:
-        """The controller answered at instant k; the command acts from k + delay."""
+        """The controller answered at instant k with ``cmd`` (4,) N (None or non-finite: the
+        fail-safe law); the command acts from sample k + n_delay."""
         ok = cmd is not None and bool(np.all(np.isfinite(cmd)))
         self._acting.append((k + self._delay, np.array(cmd, float) if ok else None))
 
     def extra(self) -> dict[str, Any]:
-        """Arrays for Trajectory.extra: estimate, truth and readings at the control instants."""
+        """Arrays for Trajectory.extra at the m control instants.
+
+        Returns:
+            ``estimate_t`` (m,) s, ``estimate_x`` and ``estimate_true_x`` (m, 22),
+            ``sensor_readings`` (m, 16) SI, ``estimate_seed`` (0-d).
+        """
         return {"estimate_t": np.asarray(self.log_t), "estimate_x": np.asarray(self.log_est),
                 "estimate_true_x": np.asarray(self.log_true),
                 "sensor_readings": np.asarray(self.log_read),
