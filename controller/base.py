@@ -63,27 +63,8 @@ class Controller(Protocol):
         ...
 
 
-def registered_actuator(name: str) -> str:
-    """The actuator registry controller ``name`` declares, without building it.
-
-    Returns:
-        Its factory's ``actuator`` attribute, a baseline's module ACTUATOR
-        (controller/baselines), else 'semi-active' (also for a name that is not registered:
-        the registry refuses it).
-    """
-    from controller.baselines import BASELINES, actuator
-    from controller.registry import CONTROLLERS
-
-    factory = CONTROLLERS.get(name)
-    if factory is None:
-        return SEMI_ACTIVE
-    if hasattr(factory, "actuator"):
-        return actuator_of(factory)
-    return actuator(name) if name in BASELINES else SEMI_ACTIVE
-
-
-
-def _offline_reason(name: str, active: bool, oracle: bool) -> str:
+def offline_reason(name: str, active: bool, oracle: bool) -> str:
+    """The refusal text for controller ``name`` (active actuator / preview oracle), else ''."""
     if active:
         return (f"{name!r} is an active-only controller (an ideal force actuator, offline "
                 f"reference rows only: truck-hil evaluate); the daemon drives semi-active "
@@ -96,7 +77,7 @@ def _offline_reason(name: str, active: bool, oracle: bool) -> str:
     return ""
 
 
-def _reads_oracle(controller: object) -> bool:
+def reads_oracle(controller: object) -> bool:
     """A factory's ``preview_oracle`` or an instance's ``preview_sensor.oracle``."""
     sensor = getattr(controller, "preview_sensor", None)
     return bool(getattr(controller, "preview_oracle", False) or getattr(sensor, "oracle", False))
@@ -105,7 +86,8 @@ def _reads_oracle(controller: object) -> bool:
 def offline_only(controller: object, name: str | None = None) -> str:
     """Why ``controller`` runs only offline: the one rule the daemon applies.
 
-    The daemon applies it at config load by name (:func:`registered_offline_only`) and to what
+    The daemon applies it at config load by name (controller.registry.registered_offline_only)
+    and to what
     its solver built. Offline only: an active actuator (an ideal force source; no damper of the
     truck is one), or a preview that reads the true road ahead (an oracle: no sensor on a truck
     measures it).
@@ -118,22 +100,4 @@ def offline_only(controller: object, name: str | None = None) -> str:
         The reason, or '' if the truck can run it.
     """
     name = name if name is not None else getattr(controller, "name", type(controller).__name__)
-    return _offline_reason(name, actuator_of(controller) == ACTIVE, _reads_oracle(controller))
-
-
-def registered_offline_only(name: str) -> str:
-    """:func:`offline_only` for registry controller ``name``, without building it.
-
-    Reads its declared actuator (:func:`registered_actuator`) and its factory's
-    ``preview_oracle``.
-
-    Returns:
-        The reason, or '' if the truck can run it (also for a name that is not registered: the
-        registry refuses it).
-    """
-    from controller.registry import CONTROLLERS
-
-    factory = CONTROLLERS.get(name)
-    if factory is None:
-        return ""
-    return _offline_reason(name, registered_actuator(name) == ACTIVE, _reads_oracle(factory))
+    return offline_reason(name, actuator_of(controller) == ACTIVE, reads_oracle(controller))

@@ -11,7 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from controller.base import Controller
+from controller.base import (
+    ACTIVE,
+    SEMI_ACTIVE,
+    Controller,
+    actuator_of,
+    offline_reason,
+    reads_oracle,
+)
 from controller.simple import ConstantForceController, PassiveController
 from plant.params import TruckParams
 
@@ -125,3 +132,37 @@ def make_controller(name: str, params: TruckParams, design_params: Any = None) -
     if not isinstance(ctrl, Controller):
         raise TypeError(f"factory for {name!r} returned {type(ctrl).__name__}, not a Controller")
     return ctrl
+
+
+def registered_actuator(name: str) -> str:
+    """The actuator registry controller ``name`` declares, without building it.
+
+    Returns:
+        Its factory's ``actuator`` attribute, a baseline's module ACTUATOR
+        (controller/baselines), else 'semi-active' (also for a name that is not registered:
+        the registry refuses it).
+    """
+    from controller.baselines import BASELINES, actuator
+
+    factory = CONTROLLERS.get(name)
+    if factory is None:
+        return SEMI_ACTIVE
+    if hasattr(factory, "actuator"):
+        return actuator_of(factory)
+    return actuator(name) if name in BASELINES else SEMI_ACTIVE
+
+
+def registered_offline_only(name: str) -> str:
+    """:func:`offline_only` for registry controller ``name``, without building it.
+
+    Reads its declared actuator (:func:`registered_actuator`) and its factory's
+    ``preview_oracle``.
+
+    Returns:
+        The reason, or '' if the truck can run it (also for a name that is not registered: the
+        registry refuses it).
+    """
+    factory = CONTROLLERS.get(name)
+    if factory is None:
+        return ""
+    return offline_reason(name, registered_actuator(name) == ACTIVE, reads_oracle(factory))

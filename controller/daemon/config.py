@@ -446,7 +446,7 @@ def _check_offline_only(source: str, name: str) -> None:
     damper of the truck is; the safety layer would replace its every non-passive force by the
     passive command), not a preview oracle (mpc-oracle: the true road ahead, which no sensor
     measures)."""
-    from controller.base import registered_offline_only
+    from controller.registry import registered_offline_only
 
     reason = registered_offline_only(name)
     if reason:

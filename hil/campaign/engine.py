@@ -20,7 +20,6 @@ from __future__ import annotations
 import functools
 import os
 import re
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from hil.campaign.runner import (  # noqa: F401 - the engine's names, re-exporte
     base_row,
     build_controller,
     execute_run,
+    project_version,
     run_in_process,
     run_serial,
 )
@@ -42,24 +42,6 @@ from hil.campaign.table import ResultStore
 
 
 @functools.cache
-def project_version() -> str:
-    """``git describe --always --dirty`` of the project checkout, else the package version."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        res = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty",
-                              "--tags"], capture_output=True, text=True, timeout=10)
-        if res.returncode == 0 and res.stdout.strip():
-            return res.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("truck-hil")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 class ProgressBar:
     """One line on stderr: [####....] done/total, running, failed, ETA."""
 

@@ -28,6 +28,7 @@ import functools
 import json
 import os
 import socket
+import subprocess
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -54,6 +55,25 @@ class Backend:
 
     run_closed_loop: Callable[..., Any]
     make_controller: Callable[..., Any]
+
+
+
+def project_version() -> str:
+    """``git describe --always --dirty`` of the project checkout, else the package version."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        res = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty",
+                              "--tags"], capture_output=True, text=True, timeout=10)
+        if res.returncode == 0 and res.stdout.strip():
+            return res.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("truck-hil")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def real_backend() -> Backend:
@@ -240,8 +260,6 @@ def run_in_process(runs: Sequence[RunSpec], campaign: str = "", *,
     """The runs one after another in this process, errors raised (RunInputError for bad
     input). params, design: simulate's (the truck already loaded); design is for the
     controllers only. before(run) / after(done): called around each run (progress)."""
-    from hil.campaign.engine import project_version
-
     version = project_version()
     out = []
     for run in runs:
@@ -258,8 +276,6 @@ def run_in_process(runs: Sequence[RunSpec], campaign: str = "", *,
 def run_serial(runs: Sequence[RunSpec], campaign: str = "") -> list[dict[str, Any]]:
     """The same runs in this process one after another, as the engine's rows (the bare loop
     the engine is measured against; a failed run is a row with status 'error')."""
-    from hil.campaign.engine import project_version
-
     version = project_version()
     return [execute_run(r, campaign, version) for r in runs]
 

@@ -576,7 +576,7 @@ def run_tradeoff(spec: TradeoffSpec, out: str | Path, *, cache: str | Path,
     title = (f"random road class {spec.road.road_class}, {spec.road.speed:g} km/h, "
              f"{spec.road.params or 'loaded truck'}, {window}"
              f"seeds {', '.join(map(str, spec.seeds))}")
-    files = save_figures(points, fronts, outdir, title)
+    files = save_figures(points, fronts, outdir, title, FIGURES)
     extra = {"passive": passive, "skipped": list(plan.skipped),
              "failed": failed, "runs": len(plan.campaign.runs), "ran": res.ran,
              "cached": res.skipped, "wall_time_s": res.wall_time_s, "workers": res.workers}

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.campaign.spec import PASSIVE
-from hil.campaign.tradeoff import FIGURES, Point
+
+if TYPE_CHECKING:  # (hil.campaign.tradeoff imports this module to draw its figures)
+    from hil.campaign.tradeoff import Point
 
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 STYLES = ("-", "--", ":", "-.")
@@ -112,15 +114,16 @@ def _figure(points: Sequence[Point], front: Sequence[int], xkey: str, ykey: str,
 
 
 def save_figures(points: Sequence[Point], fronts: dict[str, list[int]], outdir: Path,
-                 title: str) -> list[Path]:
-    """Write <stem>.png of every figure of FIGURES into outdir; returns the files."""
+                 title: str, figures: Sequence[tuple[str, str, str, str, str]]) -> list[Path]:
+    """Write <stem>.png of every figure (hil.campaign.tradeoff.FIGURES: stem, x key, y key,
+    x label, y label) into outdir; returns the files."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     files = []
-    for stem, xkey, ykey, xlabel, ylabel in FIGURES:
+    for stem, xkey, ykey, xlabel, ylabel in figures:
         fig = _figure(points, fronts[stem], xkey, ykey, xlabel, ylabel, title)
         path = outdir / f"{stem}.png"
         fig.savefig(path, dpi=110)

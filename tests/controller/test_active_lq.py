@@ -8,11 +8,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from controller.base import ACTIVE, SEMI_ACTIVE, actuator_of, registered_actuator
+from controller.base import ACTIVE, SEMI_ACTIVE, actuator_of
 from controller.daemon import safety as S
 from controller.daemon.config import ConfigError, config_from_dict, load_config
 from controller.daemon.worker import WorkerSpec, build_controller
-from controller.registry import CONTROLLERS, make_controller
+from controller.registry import CONTROLLERS, make_controller, registered_actuator
 from hil.metrics import change_pct, compute_metrics
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.damper_region import PassivityRegion

@@ -11,7 +11,6 @@ import zlib
 import numpy as np
 import pytest
 
-from controller.base import registered_offline_only
 from controller.daemon.config import ConfigError, config_from_dict
 from controller.daemon.main import main as daemon_main
 from controller.daemon.worker import (
@@ -25,7 +24,7 @@ from controller.daemon.worker import (
     WorkerSpec,
     build_controller,
 )
-from controller.registry import CONTROLLERS, make_controller
+from controller.registry import CONTROLLERS, make_controller, registered_offline_only
 from dbc.preview import MAX_POINTS
 from plant.params import load_params
 from plant.preview import RoadPreview
