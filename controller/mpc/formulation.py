@@ -147,8 +147,11 @@ THESIS_SETTINGS = MpcSettings(damper_lag=False, iso_filters=False)
 # beyond the input horizon (controller/mpc/prediction.py, Eq. T.1) instead of the passive truck,
 # barrier weight mu = 0.05 (Appendix B: 0.1).
 TUNED_WEIGHTS = Weights(cab_z_acc=5.0, bpillar_z_wk=30.0, bpillar_x_wd=18.0)
+# Chord nodes up to 0.99 f_max (the inner region's cap; (0.6, 0.9) caps at 0.9 f_max).
+FULL_RANGE_CHORDS = (0.5, 0.8, 0.93, 0.99)
 TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WEIGHTS,
-                             tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05)
+                             tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05,
+                             chord_fractions=FULL_RANGE_CHORDS)
 # The MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
 # mpc-preview-wheelbase): 0.3 s covers the wheelbase at 70 km/h (0.2 s) and what the preview
 # sensor still sees after its worst-case age (docs/preview.md). With the road known, lower
