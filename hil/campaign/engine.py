@@ -17,7 +17,6 @@ quieter event loops and without Dask's ``MALLOC_TRIM_THRESHOLD_`` (QUIET_WORKERS
 
 from __future__ import annotations
 
-import functools
 import os
 import re
 import sys
@@ -41,7 +40,6 @@ from hil.campaign.spec import Campaign
 from hil.campaign.table import ResultStore
 
 
-@functools.cache
 class ProgressBar:
     """One line on stderr: [####....] done/total, running, failed, ETA."""
 

@@ -58,6 +58,7 @@ class Backend:
 
 
 
+@functools.cache
 def project_version() -> str:
     """``git describe --always --dirty`` of the project checkout, else the package version."""
     root = Path(__file__).resolve().parents[2]
