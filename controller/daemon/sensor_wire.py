@@ -210,10 +210,10 @@ class SensorWire(DbcWire):
         if gap is None:
             self.unbridged_gaps += 1
             return False
-        for j in range(1, gap + 1):
-            w = j / (gap + 1)
-            np.multiply(self._prev_y, 1.0 - w, out=self._gap_y)
-            self._gap_y += w * y
+        for j in range(1, gap + 1):  # prev + (y - prev) j / (gap + 1), in place
+            np.subtract(y, self._prev_y, out=self._gap_y)
+            self._gap_y *= j / (gap + 1)
+            self._gap_y += self._prev_y
             self._step((s - gap - 1 + j) % self.seq_modulus, self._gap_y)
         self.bridged_cycles += gap
         return True
@@ -232,11 +232,11 @@ class SensorWire(DbcWire):
         meas = Measurement(t=float(cyc.timestamp), x=x.copy(), speed=speed, seq=s)
         meas.preview = self._preview_for(meas.t)
         faults = sorted({f"sensor_{kind}" for _, kind in found})
-        if found or not bridged:
+        if found or not bridged:  # a fault, or a gap not bridged: not trusted from here on
             self._settle = self.settle_cycles
+            if not found:
+                faults = [W.SENSOR_SETTLING]
         elif self._settle:
             self._settle -= 1
-            faults = [W.SENSOR_SETTLING]
-        if not bridged and not found:
             faults = [W.SENSOR_SETTLING]
         return StateEvent(meas, s, t_arrival, faults, sensors=tuple(found))
