@@ -19,7 +19,6 @@ from typing import Any
 import can
 
 from controller.realtime import PLANT_PRIORITY, RECORDER_PRIORITY
-from dbc.sequence import ALIAS_CYCLES
 from hil.sched import sched_fifo_while
 
 
@@ -258,22 +257,14 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
 
 
 def _audit_run(messages: list[can.Message], params, clock: str, cfg):
-    """The log audit of a run's frames, matched within the window its ``clock`` allows."""
-    from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
-    from hil.audit import audit_messages
+    """The log audit of a run's frames, matched within the window its ``clock`` allows
+    (hil.audit.clock_window)."""
+    from hil.audit import audit_messages, clock_window
     from plant.damper_region import PassivityRegion
 
-    # In lockstep the plant sends no new state before the answer (or lockstep_wait), so the
-    # newest state of a sequence is always the one answered, however long the answer took;
-    # in real time the daemon's age guarantee (dbc.sequence.ALIAS_CYCLES, the audit's default).
-    # The plant may also be held between two frames of one state there (the daemon's receiver
-    # allows LOCKSTEP_MAX_SPREAD for that; the log audit the same).
-    if clock == "realtime":
-        max_age, spread = ALIAS_CYCLES * cfg.period, None
-    else:
-        max_age, spread = 2.0 * cfg.lockstep_wait, LOCKSTEP_MAX_SPREAD
+    window = clock_window(clock, cfg.period, cfg.lockstep_wait)
     return audit_messages(messages, PassivityRegion.from_params(params.dampers),
-                          max_age=max_age, max_spread=spread)
+                          **window._asdict())
 
 
 def timing_from(run: RigRun) -> dict[str, Any]:

@@ -68,7 +68,10 @@ from hil.audit.durations import (
 from hil.audit.matching import (
     ALIAS_CYCLES,
     CANDIDATES,
+    CLOCKS,
     AnswerChain,
+    AuditWindow,
+    clock_window,
     newest_candidates,
     resolve_answers,
 )
@@ -100,10 +103,11 @@ from hil.audit.stream import (
 from hil.audit.tally import RecordTally, summarize_records
 
 __all__ = [
-    "ALIAS_CYCLES", "CANDIDATES", "FAILSAFE_REQUEST", "PERCENTILES", "REORDER_SLACK_S",
+    "ALIAS_CYCLES", "CANDIDATES", "CLOCKS", "FAILSAFE_REQUEST", "PERCENTILES", "REORDER_SLACK_S",
     "SHOWN_RUNS", "STALL_CONTEXT_S", "STREAM_LAG_S", "UNANSWERED_LISTED", "AnswerChain",
-    "AuditResult", "DurationHistogram", "ExactDurations", "Periods", "Record", "RecordTally",
-    "StreamAudit", "audit_log", "audit_messages", "command_row", "force_tolerance", "forces_of",
-    "format_percentiles", "format_summary", "is_answer", "newest_candidates", "percentiles_ms",
-    "resolve_answers", "save_audit_plots", "stream_log", "summarize_records",
+    "AuditResult", "AuditWindow", "DurationHistogram", "ExactDurations", "Periods", "Record",
+    "RecordTally", "StreamAudit", "audit_log", "audit_messages", "clock_window", "command_row",
+    "force_tolerance", "forces_of", "format_percentiles", "format_summary", "is_answer",
+    "newest_candidates", "percentiles_ms", "resolve_answers", "save_audit_plots", "stream_log",
+    "summarize_records",
 ]

@@ -7,13 +7,50 @@ from __future__ import annotations
 import bisect
 from collections import deque
 from collections.abc import Mapping, Sequence
+from typing import NamedTuple
+
+from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
+from dbc import database as dbm
 
 # The matching window (periods; dbc/sequence.py): the daemon never answers an older state.
 from dbc.sequence import ALIAS_CYCLES as ALIAS_CYCLES
+from hil.plant_config import CLOCKS
 
 CANDIDATES = 4  # states of one 4-bit sequence considered per command (newest and 3 older)
 _ORDER_COST = 10 ** 6  # an answer before an older one: the daemon answers in order, never
 _LATE_COST = 10  # an answer older than the alias window (the daemon promises never)
+
+
+class AuditWindow(NamedTuple):
+    """How far the log audit looks for a command's state (``audit_messages`` keywords)."""
+
+    max_age: float  # s, the oldest state a command may answer
+    max_spread: float | None  # s, the widest spread of one state's frames (None: default)
+
+
+def clock_window(clock: str, period: float = dbm.CYCLE,
+                 lockstep_wait: float = 1.0) -> AuditWindow:
+    """The audit window of a run on the plant's ``clock`` ('realtime' or 'lockstep').
+
+    Real time: the daemon's age guarantee, ALIAS_CYCLES periods (s), and the receivers'
+    default spread. Lockstep: the plant sends no new state before the answer (or
+    ``lockstep_wait`` wall s), so the newest state of a sequence is the one answered however
+    long the answer took (2 x lockstep_wait); and the machine may hold the plant between two
+    frames of one state, which the daemon's receiver allows for up to LOCKSTEP_MAX_SPREAD s.
+
+    Args:
+        clock: 'realtime' or 'lockstep'.
+        period: s, the state period (real time).
+        lockstep_wait: s, the plant's wall-clock wait for an answer (lockstep).
+
+    Returns:
+        AuditWindow(max_age s, max_spread s or None).
+    """
+    if clock == "realtime":
+        return AuditWindow(ALIAS_CYCLES * float(period), None)
+    if clock == "lockstep":
+        return AuditWindow(2.0 * float(lockstep_wait), LOCKSTEP_MAX_SPREAD)
+    raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
 
 
 def newest_candidates(by_seq: dict[int, tuple[list[int], list[float]]], seq: int,

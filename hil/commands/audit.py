@@ -1,7 +1,7 @@
 """``truck-hil audit LOG``: passivity and timing audit of every damper command in a bus log.
 
     truck-hil audit LOG [--json] [--plots DIR] [--commands CSV] [--stream] [--params FILE]
-                        [--dbc FILE]
+                        [--dbc FILE] [--clock {realtime,lockstep}] [--lockstep-wait S]
 
 Reads a recorded log (candump -L .log, Vector .asc / .blf, any python-can format, by suffix)
 with the DBC, independently of the processes that produced it, and joins every DamperCommand to
@@ -11,6 +11,9 @@ latency_ms, period_ms, ...), writes the per-command table (state, latency, margi
 reason) with ``--commands FILE.csv`` (row by row, as the audit goes), and the PNG plots with
 ``--plots DIR``. The log is read as it goes; ``--stream`` also bounds the memory of the audit
 itself (hil.audit.StreamAudit: for a soak log of hours), with percentiles to 10 us.
+``--clock lockstep`` audits the log of a lockstep run with the window that clock allows
+(hil.audit.clock_window: answers up to 2 x ``--lockstep-wait`` old, a state's frames spread
+by a machine stop); the default is the real-time window.
 
 Exit codes: 0 no violation; 1 a violation (non-passive, unmatched or duplicated command, or an
 unanswered state); 2 bad input (file missing or unreadable, bad parameter or DBC file).
@@ -22,6 +25,8 @@ import argparse
 import csv
 import json
 import sys
+
+from hil.plant_config import CLOCKS
 
 CSV_HEADER = ["t", "state", "state_seq", "latency_ms", "margin_N", "mode", "reason",
               "duplicate", "e2e", "force_fl", "force_fr", "force_rl", "force_rr",
@@ -43,7 +48,14 @@ def _csv_row(r) -> list:
 def _audit(args: argparse.Namespace) -> int:
     from dbc.codec import Codec
     from dbc.logs import LogFormatError
-    from hil.audit import StreamAudit, force_tolerance, format_summary, save_audit_plots, stream_log
+    from hil.audit import (
+        StreamAudit,
+        clock_window,
+        force_tolerance,
+        format_summary,
+        save_audit_plots,
+        stream_log,
+    )
     from plant.damper_region import PassivityRegion
     from plant.params import ParamsError, load_params
 
@@ -53,6 +65,9 @@ def _audit(args: argparse.Namespace) -> int:
 
     if args.stream and args.plots:
         return fail("--plots needs every record in memory: not with --stream")
+    if not args.lockstep_wait > 0:
+        return fail(f"--lockstep-wait must be > 0 s, got {args.lockstep_wait:g}")
+    window = clock_window(args.clock, lockstep_wait=args.lockstep_wait)._asdict()
     try:
         params = load_params(args.params)
         codec = Codec(args.dbc)
@@ -78,9 +93,9 @@ def _audit(args: argparse.Namespace) -> int:
             bad.append(r)
 
     # --stream: answer order fixed 2 s back, states forgotten, latency/period in 10 us bins
-    audit = (StreamAudit(region, codec, on_record=on_record) if args.stream else
+    audit = (StreamAudit(region, codec, on_record=on_record, **window) if args.stream else
              StreamAudit(region, codec, lag=None, keep_records=bool(args.plots), exact=True,
-                         on_record=on_record))
+                         on_record=on_record, **window))
     try:
         result = stream_log(args.log, audit)
     except (OSError, LogFormatError, ValueError) as exc:
@@ -125,4 +140,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--params", metavar="FILE",
                    help="truck parameter YAML: the damper passivity region (default: loaded)")
     p.add_argument("--dbc", metavar="FILE", help="DBC file (default: the project's)")
+    p.add_argument("--clock", choices=CLOCKS, default="realtime",
+                   help="the plant clock the log was recorded with: the matching window "
+                   "(default: realtime)")
+    p.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
+                   help="with --clock lockstep: the plant's wall-clock wait for an answer "
+                   "(default: 1.0 s, truck-hil plant's)")
     p.set_defaults(func=_audit)

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.realtime import PLANT_PRIORITY
+from hil.plant_config import CLOCKS
 from hil.rig import ANSWER_WAIT_S, demo_ok, run_rig, timing_from, unanswered_skips
 
 DEFAULT_CONTROLLER = "mpc"
@@ -257,7 +258,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settle", type=float, default=DEMO_SETTLE,
                    help=f"seconds of flat road first (default {DEMO_SETTLE:g})")
     p.add_argument("--seed", type=int, default=0, help="random-road seed (default 0)")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+    p.add_argument("--clock", choices=CLOCKS, default="realtime",
                    help="plant clock (default realtime)")
     p.add_argument("--command-timeout-cycles", type=int, default=2,
                    help="damper ECU command timeout in cycles (default 2)")

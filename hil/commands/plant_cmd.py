@@ -30,6 +30,7 @@ import signal
 import sys
 
 from controller.realtime import PLANT_PRIORITY
+from hil.plant_config import CLOCKS
 
 
 def _plant(args: argparse.Namespace) -> int:
@@ -143,7 +144,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default socketcan; virtual only works in-process)")
     p.add_argument("--channel", default="vcan0", help="bus channel (default vcan0)")
     p.add_argument("--scenario", default="random-road", help="load case (default random-road)")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
+    p.add_argument("--clock", choices=CLOCKS, default="realtime",
                    help="wall-clock real time (default) or simulated-time lockstep")
     p.add_argument("--params", metavar="FILE", help="truck parameter YAML (default: loaded)")
     p.add_argument("--duration", type=float, default=None,

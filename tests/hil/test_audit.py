@@ -620,12 +620,9 @@ def test_failsafe_requests_answer_no_state(mode):
     assert s["non_passive"] == 0 and s["unmatched_commands"] == 0
 
 
-def test_a_state_held_between_two_of_its_frames_is_one_state_with_the_lockstep_spread():
-    """Lockstep: the plant may be held between two frames of a state (the machine stopped it
-    for 60 ms). The default receiver spread (10 periods) splits that state and its answer goes
-    out of order; with the daemon's lockstep spread (hil.rig passes it) it is one state,
-    answered in order, as the daemon saw it."""
-    from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
+def _held_state_traffic():
+    """40 lockstep states and answers, the plant held 60 ms between two frames of state 20
+    (and its answer after them); and the truth of which command answers which state."""
 
     def t_of(k):
         return 1.7e9 + k * dbm.CYCLE + (0.06 if k > 20 else 0.0)
@@ -639,6 +636,17 @@ def test_a_state_held_between_two_of_its_frames_is_one_state_with_the_lockstep_s
                 m.timestamp < 1.7e9 + 21 * dbm.CYCLE:
             m.timestamp += 0.06
     msgs.sort(key=lambda m: m.timestamp)
+    return msgs, truth
+
+
+def test_a_state_held_between_two_of_its_frames_is_one_state_with_the_lockstep_spread():
+    """Lockstep: the plant may be held between two frames of a state (the machine stopped it
+    for 60 ms). The default receiver spread (10 periods) splits that state and its answer goes
+    out of order; with the daemon's lockstep spread (hil.rig passes it) it is one state,
+    answered in order, as the daemon saw it."""
+    from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
+
+    msgs, truth = _held_state_traffic()
     window = 1.0  # the rig's lockstep matching window (2 x lockstep_wait)
     split = audit_messages(msgs, max_age=window).summary
     assert split["states"] == 39 and split["out_of_order_commands"] == 1, split
@@ -658,3 +666,33 @@ def test_a_state_held_between_two_of_its_frames_is_one_state_with_the_lockstep_s
     assert _audit_run(msgs, load_params(), "realtime", cfg).summary["states"] == 39
     with pytest.raises(ValueError, match="max_spread"):
         audit_messages(msgs, max_spread=0.0)
+
+
+def test_clock_window_is_the_daemon_guarantee_in_real_time_and_the_wait_in_lockstep():
+    from controller.daemon.loop_base import LOCKSTEP_MAX_SPREAD
+    from hil.audit import ALIAS_CYCLES, clock_window
+
+    assert clock_window("realtime") == (ALIAS_CYCLES * dbm.CYCLE, None)
+    assert clock_window("realtime", period=0.01).max_age == pytest.approx(ALIAS_CYCLES * 0.01)
+    assert clock_window("lockstep", lockstep_wait=0.3) == (0.6, LOCKSTEP_MAX_SPREAD)
+    with pytest.raises(ValueError, match="clock must be one of.*'wallclock'"):
+        clock_window("wallclock")
+
+
+@pytest.mark.parametrize("stream", [False, True])
+def test_audit_cli_clock_lockstep_keeps_a_held_state_whole(tmp_path, capsys, stream):
+    """``truck-hil audit --clock lockstep`` audits a lockstep log with that clock's window:
+    the state held between its frames is one state, every answer in order (exit 0); the
+    default real-time window splits it (exit 1)."""
+    msgs, _ = _held_state_traffic()
+    log = tmp_path / "lockstep.log"
+    write_messages(log, msgs)
+    extra = ["--stream"] if stream else []
+    assert cli_main(["audit", str(log), "--json", *extra]) == 1
+    split = json.loads(capsys.readouterr().out)
+    assert split["states"] == 39 and not split["ok"], split
+    assert cli_main(["audit", str(log), "--json", "--clock", "lockstep", *extra]) == 0
+    whole = json.loads(capsys.readouterr().out)
+    assert whole["states"] == whole["answers"] == 40 and whole["ok"], whole
+    assert cli_main(["audit", str(log), "--clock", "lockstep", "--lockstep-wait", "0"]) == 2
+    assert "--lockstep-wait must be > 0 s, got 0" in capsys.readouterr().err

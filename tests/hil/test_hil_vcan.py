@@ -37,7 +37,7 @@ from controller.realtime import FAULTS_PRIORITY, PLANT_PRIORITY
 from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperMode
 from dbc.logs import read_messages
-from hil.audit import audit_log, audit_messages, force_tolerance
+from hil.audit import audit_log, audit_messages, clock_window, force_tolerance
 from hil.soak import rig_env, wait_for_frame
 from hil.stall_canary import Canaries, CanaryReport, StallCanary
 from tests.conftest import require_vcan
@@ -426,9 +426,9 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
     rig.start_recorder()
     plant = rig.plant(duration=2.0, settle=0.5, clock="lockstep")
     finish(rig)
-    # lockstep: the plant sends no newer state while it waits (up to 1 s wall) for an answer,
-    # so an answer may be older than the real-time audit's 50 ms and still be unambiguous
-    aud = audit_messages(read_messages(rig.log), max_age=1.0)
+    # the lockstep window: an answer may be older than the real-time audit's 70 ms, and the
+    # machine may hold the plant between two frames of one state (hil.audit.clock_window)
+    aud = audit_messages(read_messages(rig.log), **clock_window("lockstep")._asdict())
     assert_passive_and_matched(aud, plant)
     assert set(plant["actuation"]) == {"on_time"}, plant["actuation"]
     # no cycle fell back: the lockstep daemon waited for its solver (before 2026-12-13 it kept
