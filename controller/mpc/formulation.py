@@ -205,6 +205,20 @@ class InnerRegion:
         return lo, hi
 
 
+def _inner_box(v: float, cmin: float, cap: float,
+               chords: list[tuple[float, float]]) -> tuple[float, float]:
+    """(lo, hi) of the inner region at damper velocity ``v`` (m/s), normalised force:
+    |u| in [c_min |v|, min(chords, cap)] on the passive side (``MpcFormulation.u0_box``)."""
+    sv = abs(v)
+    lo_m = cmin * sv
+    hi_m = cap
+    for a, b in chords:
+        c = a + b * sv
+        if c < hi_m:
+            hi_m = c
+    return (-hi_m, -lo_m) if v >= 0 else (lo_m, hi_m)
+
+
 @dataclass
 class QpData:
     """One cycle's QP in the normalised input U (nu*4,): min U^T H U + 2 g^T U, s.t. rows >= 0.
@@ -503,25 +517,9 @@ class MpcFormulation:
         vm = None if v_meas is None else np.asarray(v_meas, dtype=float).tolist()
         lo_a, hi_a = np.empty(len(vp)), np.empty(len(vp))
         for i, v in enumerate(vp):
-            # box at the predicted velocity: |u| in [c_min |v|, min(chords, cap)], passive sign
-            sv = abs(v)
-            lo_m = cmin * sv
-            hi_m = cap
-            for a, b in chords:
-                c = a + b * sv
-                if c < hi_m:
-                    hi_m = c
-            lo, hi = (-hi_m, -lo_m) if v >= 0 else (lo_m, hi_m)
+            lo, hi = _inner_box(v, cmin, cap, chords)
             if vm is not None:  # intersect with the box at the measured velocity
-                w_ = vm[i]
-                sw = abs(w_)
-                lo_m = cmin * sw
-                hi_m = cap
-                for a, b in chords:
-                    c = a + b * sw
-                    if c < hi_m:
-                        hi_m = c
-                lo2, hi2 = (-hi_m, -lo_m) if w_ >= 0 else (lo_m, hi_m)
+                lo2, hi2 = _inner_box(vm[i], cmin, cap, chords)
                 lo_i, hi_i = max(lo, lo2), min(hi, hi2)
                 lo, hi = (lo_i, hi_i) if hi_i - lo_i >= wmin else (lo2, hi2)
             if hi - lo < wmin:  # widen (the final saturation catches the excess)
