@@ -451,13 +451,8 @@ class Codec:
     def decode_state(self, messages: list[can.Message]) -> TruckStateFrame:
         """Decode one complete cycle (five frames, any order), checking id, length, CRC, counter
         consistency and range; raises FrameError. Receivers use StateReceiver instead."""
-        frames = self.checked_cycle(messages, self.state_ids, "state")
-        vals = self.state.unpack(frames)
-        bad = self.state.out_of_range(vals)
-        if bad:
-            raise FrameError(E2EStatus.OUT_OF_RANGE, bad)
-        ts = max(float(m.timestamp or 0.0) for m in messages)
-        return self._state_from_values(vals, frames[0][1] & 0x0F, ts)
+        vals, counter, ts = self.decode_cycle(messages, self.state_ids, self.state, "state")
+        return self._state_from_values(vals, counter, ts)
 
     def quantize_state(self, frame: TruckStateFrame) -> TruckStateFrame:
         """What a receiver decodes from encode_state(frame): same seq % 15, quantised x."""
@@ -603,6 +598,17 @@ class Codec:
         if len(counters) != 1:
             raise FrameError(E2EStatus.WRONG_SEQUENCE, f"{what} frames of mixed cycles {counters}")
         return frames
+
+    def decode_cycle(self, messages: list[can.Message], ids: tuple[int, ...] | list[int],
+                     group: _Group, what: str) -> tuple[np.ndarray, int, float]:
+        """One complete cycle of ``group`` checked (checked_cycle, then range; FrameError):
+        (values in group signal order, the alive counter, the newest timestamp s)."""
+        frames = self.checked_cycle(messages, ids, what)
+        vals = group.unpack(frames)
+        bad = group.out_of_range(vals)
+        if bad:
+            raise FrameError(E2EStatus.OUT_OF_RANGE, bad)
+        return vals, frames[0][1] & 0x0F, max(float(m.timestamp or 0.0) for m in messages)
 
     def check_e2e(self, msg: can.Message) -> MessageLayout:
         lay, status, detail = self.classify(msg)

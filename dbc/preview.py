@@ -134,16 +134,8 @@ class PreviewCodec:
         """Decode one complete profile (four frames, any order; checks E2E, counter
         consistency, range, header). Raises FrameError / ValueError. Receivers use
         PreviewAssembler."""
-        from dbc.codec import FrameError
-        from dbc.e2e import E2EStatus
-
-        frames = self.codec.checked_cycle(messages, self.ids, "preview")
-        vals = self.group.unpack(frames)
-        bad = self.group.out_of_range(vals)
-        if bad:
-            raise FrameError(E2EStatus.OUT_OF_RANGE, bad)
-        ts = max(float(m.timestamp or 0.0) for m in messages)
-        return self.decode_values(vals, frames[0][1] & 0x0F, ts)
+        vals, counter, ts = self.codec.decode_cycle(messages, self.ids, self.group, "preview")
+        return self.decode_values(vals, counter, ts)
 
 
 class PreviewAssembler:

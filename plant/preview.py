@@ -37,8 +37,7 @@ from typing import Any
 import numpy as np
 
 from plant.excitation import Excitation
-from plant.params.loader import PARAMS_DIR, ParamsError, _leaf
-from plant.params.yaml_file import read_yaml
+from plant.params.loader import PARAMS_DIR, ParamsError, _leaf, load_yaml_file
 
 DEFAULT_PREVIEW = PARAMS_DIR / "preview.yaml"
 ORACLE_PREVIEW = PARAMS_DIR / "preview_oracle.yaml"
@@ -173,8 +172,7 @@ def load_preview(path: str | Path | None = None) -> PreviewParams:
     Raises:
         ParamsError: the file is unreadable, not YAML or invalid.
     """
-    p = Path(path) if path is not None else DEFAULT_PREVIEW
-    return preview_from_dict(read_yaml(p, ParamsError, "preview sensor file"), str(p))
+    return load_yaml_file(path, DEFAULT_PREVIEW, "preview sensor file", preview_from_dict)
 
 
 # -- the true road ahead -------------------------------------------------------------------

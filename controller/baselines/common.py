@@ -23,7 +23,9 @@ over the controller period (noisier, one sample late).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -46,6 +48,11 @@ def design_params_or_default(design: object) -> TruckParams:
 def options_from(design: object) -> dict:
     """Controller options when the registry passes a dict as design_params (else empty)."""
     return dict(design) if isinstance(design, dict) else {}
+
+
+def parallel_passive(v_rel: np.ndarray, c_p: np.ndarray) -> np.ndarray:
+    """Force (N) of a passive damper c_p (N*s/m) in parallel: -c_p v_rel (m/s)."""
+    return -np.asarray(c_p) * np.asarray(v_rel, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -118,6 +125,15 @@ class BaselineBase:
         self.b_pass = self.model.b_pass.copy()  # (4,) N*s/m, passive damper of the design truck
         self._u_prev = np.zeros(N_DAMPERS)
 
+    def tuned_gain(self, value: float | np.ndarray | None, ratio: float,
+                   what: str) -> np.ndarray:
+        """A per-damper gain (4,) N*s/m: ``value``, or ``ratio`` * b_pass when it is None.
+
+        Raises:
+            ValueError: the gain is not finite and >= 0 (message names ``what``).
+        """
+        return per_damper(ratio * self.b_pass if value is None else value, what)
+
     def reset(self) -> None:
         """Forget the previous command."""
         self._u_prev = np.zeros(N_DAMPERS)
@@ -172,6 +188,49 @@ class BaselineBase:
             (4,) N, as the semi-active damper would apply the demand.
         """
         return self.region.saturate(v, u_des)
+
+
+class ParallelPassiveBase(BaselineBase):
+    """A law on the corner velocities plus a passive damper ``c_p`` (4,) N*s/m in parallel."""
+
+    c_p: np.ndarray
+
+    def law(self, v_s: np.ndarray, v_u: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
+        """The law's force demand without the parallel damper; subclasses implement it.
+
+        Args:
+            v_s, v_u: (4,) absolute vertical chassis- and axle-point velocities, m/s.
+            v_rel: (4,) damper velocity, m/s.
+
+        Returns:
+            (4,) N.
+        """
+        raise NotImplementedError
+
+    def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
+        """The law plus the parallel passive demand: (4,) N before saturation
+        (arguments as ``BaselineBase.demand``)."""
+        v_s, v_u = self.kin.velocities(x)
+        v_rel = x[DEFL_RATE]
+        return self.law(v_s, v_u, v_rel) + parallel_passive(v_rel, self.c_p)
+
+
+_Baseline = TypeVar("_Baseline", bound=BaselineBase)
+
+
+def make_with_options(cls: Callable[..., _Baseline], params: TruckParams, design: object,
+                      *names: str) -> _Baseline:
+    """A registry factory's body: ``cls`` on ``params`` with its options from ``design``.
+
+    Args:
+        cls: the controller class; takes (params, design, **options).
+        design: the registry's design_params: a TruckParams to design from, or a dict of
+            options (missing ones are passed as None: the tuned defaults).
+        names: the keyword options ``cls`` takes from the dict.
+    """
+    opts = options_from(design)
+    return cls(params, design if isinstance(design, TruckParams) else None,
+               **{name: opts.get(name) for name in names})
 
 
 def per_damper(value: float | np.ndarray, what: str) -> np.ndarray:

@@ -16,10 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.baselines.common import BaselineBase, options_from, per_damper
-from controller.baselines.skyhook import parallel_passive
+from controller.baselines.common import ParallelPassiveBase, make_with_options
 from plant.params import TruckParams
-from plant.state import DEFL_RATE, Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): c_gnd = GROUNDHOOK_RATIO * passive damping.
 GROUNDHOOK_RATIO = 12.0
@@ -38,7 +36,7 @@ def groundhook_demand(v_u: np.ndarray, v_rel: np.ndarray, c_gnd: np.ndarray) -> 
     return np.where(v_u * v_rel < 0, np.asarray(c_gnd) * v_u, 0.0)
 
 
-class GroundhookController(BaselineBase):
+class GroundhookController(ParallelPassiveBase):
     """Continuous groundhook on the four axle corners."""
 
     name = "groundhook"
@@ -47,16 +45,12 @@ class GroundhookController(BaselineBase):
                  c_gnd: float | np.ndarray | None = None,
                  c_p: float | np.ndarray | None = None) -> None:
         super().__init__(params, design)
-        self.c_gnd = per_damper(GROUNDHOOK_RATIO * self.b_pass if c_gnd is None else c_gnd,
-                                "c_gnd")
-        self.c_p = per_damper(GROUNDHOOK_CP_RATIO * self.b_pass if c_p is None else c_p, "c_p")
+        self.c_gnd = self.tuned_gain(c_gnd, GROUNDHOOK_RATIO, "c_gnd")
+        self.c_p = self.tuned_gain(c_p, GROUNDHOOK_CP_RATIO, "c_p")
 
-    def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Groundhook plus parallel passive demand: (4,) N before saturation
-        (arguments as ``BaselineBase.demand``)."""
-        _, v_u = self.kin.velocities(x)
-        v_rel = x[DEFL_RATE]
-        return groundhook_demand(v_u, v_rel, self.c_gnd) + parallel_passive(v_rel, self.c_p)
+    def law(self, v_s: np.ndarray, v_u: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
+        """Groundhook demand, (4,) N (arguments as ``ParallelPassiveBase.law``)."""
+        return groundhook_demand(v_u, v_rel, self.c_gnd)
 
 
 def make_groundhook(params: TruckParams, design: object = None) -> GroundhookController:
@@ -66,6 +60,4 @@ def make_groundhook(params: TruckParams, design: object = None) -> GroundhookCon
         design: the registry's design_params: a TruckParams to design from, or options
             {'c_gnd', 'c_p'} in N*s/m (missing: the tuned defaults).
     """
-    opts = options_from(design)
-    return GroundhookController(params, design if isinstance(design, TruckParams) else None,
-                                c_gnd=opts.get("c_gnd"), c_p=opts.get("c_p"))
+    return make_with_options(GroundhookController, params, design, "c_gnd", "c_p")

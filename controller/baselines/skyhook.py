@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.baselines.common import BaselineBase, options_from, per_damper
+from controller.baselines.common import ParallelPassiveBase, make_with_options
+from controller.baselines.common import parallel_passive as parallel_passive
 from plant.params import TruckParams
-from plant.state import DEFL_RATE, Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): c_sky = SKYHOOK_RATIO * passive damping per damper,
 # c_p = SKYHOOK_CP_RATIO * passive damping.
@@ -42,12 +42,7 @@ def skyhook_demand(v_s: np.ndarray, v_rel: np.ndarray, c_sky: np.ndarray) -> np.
     return np.where(v_s * v_rel > 0, -np.asarray(c_sky) * v_s, 0.0)
 
 
-def parallel_passive(v_rel: np.ndarray, c_p: np.ndarray) -> np.ndarray:
-    """Force (N) of a passive damper c_p (N*s/m) in parallel: -c_p v_rel (m/s)."""
-    return -np.asarray(c_p) * np.asarray(v_rel, dtype=float)
-
-
-class SkyhookController(BaselineBase):
+class SkyhookController(ParallelPassiveBase):
     """Continuous skyhook on the four chassis corners."""
 
     name = "skyhook"
@@ -56,15 +51,12 @@ class SkyhookController(BaselineBase):
                  c_sky: float | np.ndarray | None = None,
                  c_p: float | np.ndarray | None = None) -> None:
         super().__init__(params, design)
-        self.c_sky = per_damper(SKYHOOK_RATIO * self.b_pass if c_sky is None else c_sky, "c_sky")
-        self.c_p = per_damper(SKYHOOK_CP_RATIO * self.b_pass if c_p is None else c_p, "c_p")
+        self.c_sky = self.tuned_gain(c_sky, SKYHOOK_RATIO, "c_sky")
+        self.c_p = self.tuned_gain(c_p, SKYHOOK_CP_RATIO, "c_p")
 
-    def demand(self, meas: Measurement, x: np.ndarray) -> np.ndarray:
-        """Skyhook plus parallel passive demand: (4,) N before saturation
-        (arguments as ``BaselineBase.demand``)."""
-        v_s, _ = self.kin.velocities(x)
-        v_rel = x[DEFL_RATE]
-        return skyhook_demand(v_s, v_rel, self.c_sky) + parallel_passive(v_rel, self.c_p)
+    def law(self, v_s: np.ndarray, v_u: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
+        """Skyhook demand, (4,) N (arguments as ``ParallelPassiveBase.law``)."""
+        return skyhook_demand(v_s, v_rel, self.c_sky)
 
 
 def make_skyhook(params: TruckParams, design: object = None) -> SkyhookController:
@@ -74,6 +66,4 @@ def make_skyhook(params: TruckParams, design: object = None) -> SkyhookControlle
         design: the registry's design_params: a TruckParams to design from, or options
             {'c_sky', 'c_p'} in N*s/m (missing: the tuned defaults).
     """
-    opts = options_from(design)
-    return SkyhookController(params, design if isinstance(design, TruckParams) else None,
-                             c_sky=opts.get("c_sky"), c_p=opts.get("c_p"))
+    return make_with_options(SkyhookController, params, design, "c_sky", "c_p")

@@ -17,6 +17,7 @@ import platform
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,22 @@ def _summary(times) -> dict[str, Any]:
     return {**unit_stats(times, "ms", 1e3), "mean_ms": float(ms.mean()), "cycles": int(ms.size)}
 
 
+def _timed_in_turn(first: Callable[[Measurement], np.ndarray],
+                   second: Callable[[Measurement], np.ndarray],
+                   meas: Measurement) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """``first(meas)`` then ``second(meas)``, each timed with perf_counter.
+
+    Returns:
+        (first's command, second's command, first's time s, second's time s).
+    """
+    t0 = time.perf_counter()
+    a = first(meas)
+    t1 = time.perf_counter()
+    b = second(meas)
+    t2 = time.perf_counter()
+    return a, b, t1 - t0, t2 - t1
+
+
 class _Pair:
     """Python and C controller on the same measurement, each call timed."""
 
@@ -69,37 +86,46 @@ class _Pair:
     def command(self, meas: Measurement) -> np.ndarray:
         self.states.append(np.array(meas.x, dtype=float))
         if len(self.states) % 2:
-            t0 = time.perf_counter()
-            u = self.py.command(meas)
-            t1 = time.perf_counter()
-            uc = self.c.command(meas)
-            t2 = time.perf_counter()
-            self.t_py.append(t1 - t0)
-            self.t_c.append(t2 - t1)
+            u, uc, dt_py, dt_c = _timed_in_turn(self.py.command, self.c.command, meas)
         else:
-            t0 = time.perf_counter()
-            uc = self.c.command(meas)
-            t1 = time.perf_counter()
-            u = self.py.command(meas)
-            t2 = time.perf_counter()
-            self.t_c.append(t1 - t0)
-            self.t_py.append(t2 - t1)
+            uc, u, dt_c, dt_py = _timed_in_turn(self.c.command, self.py.command, meas)
+        self.t_py.append(dt_py)
+        self.t_c.append(dt_c)
         self.max_rel = max(self.max_rel, float(np.max(np.abs(uc - u) / np.maximum(np.abs(u),
                                                                                      1.0))))
         return u
 
 
-def _native(out: Path, states: np.ndarray, codec_frames: np.ndarray) -> tuple[np.ndarray, ...]:
-    exe = out / "tsc_bench"
-    cmd = [compiler(), *CFLAGS, "-I", str(out), str(HARNESS), str(out / "tsc.o"),
-           str(out / "tsc_data.o"), "-o", str(exe), "-lm"]
+def run_harness(out: Path, harness: Path, stem: str, inputs: dict[str, np.ndarray],
+                n: int) -> np.ndarray:
+    """Build a native bench harness against out/<stem>.o and out/<stem>_data.o and run it.
+
+    Args:
+        out: the folder of the emitted, built C code; the harness's files go there too.
+        harness: the harness's C source.
+        stem: the objects' stem ("tsc", "tsc_est"); the executable is <stem>_bench.
+        inputs: file name -> array, written raw in order and passed in that order.
+        n: cycles, the argument after the inputs.
+
+    Returns:
+        The little-endian float64 contents of the times.bin the harness writes.
+    """
+    exe = out / f"{stem}_bench"
+    cmd = [compiler(), *CFLAGS, "-I", str(out), str(harness), str(out / f"{stem}.o"),
+           str(out / f"{stem}_data.o"), "-o", str(exe), "-lm"]
     subprocess.run(cmd, check=True, capture_output=True, cwd=out)
-    states.astype("<f8").tofile(out / "states.bin")
-    codec_frames.astype(np.uint8).tofile(out / "frames.bin")
+    paths = [out / name for name in inputs]
+    for path, values in zip(paths, inputs.values(), strict=True):
+        values.tofile(path)
+    subprocess.run([str(exe), *map(str, paths), str(n), str(out / "times.bin")], check=True,
+                   capture_output=True)
+    return np.fromfile(out / "times.bin", dtype="<f8")
+
+
+def _native(out: Path, states: np.ndarray, codec_frames: np.ndarray) -> tuple[np.ndarray, ...]:
     n = states.shape[0]
-    subprocess.run([str(exe), str(out / "states.bin"), str(out / "frames.bin"), str(n),
-                    str(out / "times.bin")], check=True, capture_output=True)
-    t = np.fromfile(out / "times.bin", dtype="<f8")
+    t = run_harness(out, HARNESS, "tsc", {"states.bin": states.astype("<f8"),
+                                          "frames.bin": codec_frames.astype(np.uint8)}, n)
     return t[:n], t[n:]
 
 

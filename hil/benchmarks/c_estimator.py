@@ -14,33 +14,25 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from controller.codegen.build import CFLAGS, build, compiler
+from controller.codegen.build import build
 from controller.codegen.ctypes_estimator import CEstimator, PairedEstimator
 from controller.codegen.emitter import emit_estimator
 from controller.codegen.export import export_estimator
-from hil.benchmarks.c_controller import _summary, finish, table
+from hil.benchmarks.c_controller import _summary, finish, run_harness, table
 from hil.benchmarks.c_controller import add_arguments as add_arguments  # same options
 
 HARNESS = Path(__file__).resolve().parents[2] / "controller" / "codegen" / "bench_est_main.c"
 
 
 def _native(out: Path, readings: np.ndarray, forces: np.ndarray) -> tuple[np.ndarray, ...]:
-    exe = out / "tsc_est_bench"
-    cmd = [compiler(), *CFLAGS, "-I", str(out), str(HARNESS), str(out / "tsc_est.o"),
-           str(out / "tsc_est_data.o"), "-o", str(exe), "-lm"]
-    subprocess.run(cmd, check=True, capture_output=True, cwd=out)
-    readings.astype("<f8").tofile(out / "readings.bin")
-    forces.astype("<f8").tofile(out / "forces.bin")
     n = readings.shape[0]
-    subprocess.run([str(exe), str(out / "readings.bin"), str(out / "forces.bin"), str(n),
-                    str(out / "times.bin")], check=True, capture_output=True)
-    t = np.fromfile(out / "times.bin", dtype="<f8")
+    t = run_harness(out, HARNESS, "tsc_est", {"readings.bin": readings.astype("<f8"),
+                                              "forces.bin": forces.astype("<f8")}, n)
     return t[:n], t[n:].reshape(n, -1)
 
 

@@ -29,6 +29,7 @@ import hashlib
 import json
 import math
 import re
+from collections.abc import Collection
 from dataclasses import dataclass, field, fields
 from itertools import product
 from pathlib import Path
@@ -200,6 +201,32 @@ def _as_list(value: Any, where: str) -> list[Any]:
     return value if isinstance(value, list) else [value]
 
 
+def _non_empty_str(value: Any, where: str) -> str:
+    """``value`` if it is a non-empty string, else SpecError at ``where``."""
+    if not isinstance(value, str) or not value:
+        raise SpecError(f"{where}: expected a non-empty string, got {value!r}")
+    return value
+
+
+def _options(value: Any, where: str) -> dict[str, Any]:
+    """An 'options' field: a mapping (missing or empty: {}), else SpecError at ``where``."""
+    options = value or {}
+    if not isinstance(options, dict):
+        raise SpecError(f"{where}: expected a mapping, got {options!r}")
+    return options
+
+
+def _names(value: Any, where: str, valid: Collection[str], what: str) -> list[str]:
+    """A name or list of names, each one of ``valid`` (SpecError names ``what``, e.g. 'load
+    case', at the first unknown one)."""
+    out = []
+    for i, s in enumerate(_as_list(value, where)):
+        if s not in valid:
+            raise SpecError(f"{where}[{i}]: unknown {what} {s!r} (valid: {', '.join(valid)})")
+        out.append(s)
+    return out
+
+
 def _known() -> tuple[str, ...]:
     from controller.registry import CONTROLLERS
 
@@ -237,12 +264,8 @@ def _controller(value: Any, where: str) -> list[ControllerVariant]:
     if name not in known:
         raise SpecError(f"{where}.name: unknown controller {name!r} (valid: all, "
                         f"{', '.join(known)})")
-    label = value.get("label", name)
-    if not isinstance(label, str) or not label:
-        raise SpecError(f"{where}.label: expected a non-empty string, got {label!r}")
-    options = value.get("options") or {}
-    if not isinstance(options, dict):
-        raise SpecError(f"{where}.options: expected a mapping, got {options!r}")
+    label = _non_empty_str(value.get("label", name), f"{where}.label")
+    options = _options(value.get("options"), f"{where}.options")
     allowed = CONTROLLER_OPTIONS.get(name, {})
     for k, v in options.items():
         if k not in allowed:
@@ -318,13 +341,7 @@ def parse_seeds(value: Any, where: str = "seeds") -> list[int]:
 def _scenarios(value: Any, where: str) -> list[str]:
     from plant.scenarios import SCENARIOS
 
-    out = []
-    for i, s in enumerate(_as_list(value, where)):
-        if s not in SCENARIOS:
-            raise SpecError(f"{where}[{i}]: unknown load case {s!r} (valid: "
-                            f"{', '.join(SCENARIOS)})")
-        out.append(s)
-    return out
+    return _names(value, where, SCENARIOS, "load case")
 
 
 def _road_classes(value: Any, where: str) -> list[str]:
@@ -384,13 +401,7 @@ def _params_list(value: Any, where: str, base: Path | None) -> list[ParamsFile]:
 
 
 def _estimators(value: Any, where: str) -> list[str]:
-    out = []
-    for i, e in enumerate(_as_list(value, where)):
-        if e not in ESTIMATORS:
-            raise SpecError(f"{where}[{i}]: unknown estimator {e!r} (valid: "
-                            f"{', '.join(ESTIMATORS)})")
-        out.append(e)
-    return out
+    return _names(value, where, ESTIMATORS, "estimator")
 
 
 def _run(controller: ControllerVariant, scenario: str, seed: int, road_class: str, speed: float,
@@ -436,9 +447,7 @@ def campaign_from_dict(raw: Any, name: str = "campaign", base: Path | None = Non
     for k in raw:
         if k not in TOP_KEYS:
             raise SpecError(f"{k}: unknown key (valid: {', '.join(TOP_KEYS)})")
-    cname = raw.get("name", name)
-    if not isinstance(cname, str) or not cname:
-        raise SpecError(f"name: expected a non-empty string, got {cname!r}")
+    cname = _non_empty_str(raw.get("name", name), "name")
     report = _report(raw.get("report"))
     runs: list[RunSpec] = []
     if "runs" in raw:

@@ -41,6 +41,8 @@ from hil.campaign.spec import (
     RunSpec,
     SpecError,
     _check_type,
+    _non_empty_str,
+    _options,
     campaign_from_dict,
     parse_seeds,
 )
@@ -228,12 +230,8 @@ def _family(raw: Any, where: str) -> Family:
         raise SpecError(f"{where}.controller: expected a controller name, got {ctrl!r}")
     if ctrl == PASSIVE:
         raise SpecError(f"{where}.controller: passive is the reference point, not a family")
-    name = raw.get("family", ctrl)
-    if not isinstance(name, str) or not name:
-        raise SpecError(f"{where}.family: expected a non-empty string, got {name!r}")
-    options = raw.get("options") or {}
-    if not isinstance(options, dict):
-        raise SpecError(f"{where}.options: expected a mapping, got {options!r}")
+    name = _non_empty_str(raw.get("family", ctrl), f"{where}.family")
+    options = _options(raw.get("options"), f"{where}.options")
     lines = raw.get("lines")
     if not isinstance(lines, list) or not lines:
         raise SpecError(f"{where}.lines: expected a non-empty list, got {lines!r}")
@@ -255,9 +253,7 @@ def tradeoff_spec_from_dict(raw: Any, name: str = "tradeoff",
                             base: Path | None = None) -> TradeoffSpec:
     """Validate a parsed trade-off spec (SpecError naming the key and value)."""
     raw = _mapping(raw, "the spec", TOP_KEYS) if raw is not None else {}
-    sname = raw.get("name", name)
-    if not isinstance(sname, str) or not sname:
-        raise SpecError(f"name: expected a non-empty string, got {sname!r}")
+    sname = _non_empty_str(raw.get("name", name), "name")
     seeds = tuple(parse_seeds(raw.get("seeds", "0-2")))
     if not seeds:
         raise SpecError("seeds: no seed given")

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from plant.params.yaml_file import read_yaml
 
 PARAMS_DIR = Path(__file__).resolve().parent
 DEFAULT_PARAMS = PARAMS_DIR / "tractor_semitrailer.yaml"
 UNLOADED_PARAMS = PARAMS_DIR / "tractor_semitrailer_unloaded.yaml"
+_T = TypeVar("_T")
 
 
 class ParamsError(ValueError):
@@ -340,5 +342,20 @@ def load_params(path: str | Path | None = None) -> TruckParams:
     Raises:
         ParamsError: the file is unreadable, not YAML or invalid.
     """
-    p = Path(path) if path is not None else DEFAULT_PARAMS
-    return params_from_dict(read_yaml(p, ParamsError, "parameter file"), str(p))
+    return load_yaml_file(path, DEFAULT_PARAMS, "parameter file", params_from_dict)
+
+
+def load_yaml_file(path: str | Path | None, default: Path, what: str,
+                   from_dict: Callable[[Any, str], _T]) -> _T:
+    """``from_dict`` of a YAML file's top level and the file's name.
+
+    Args:
+        path: the file (None: ``default``).
+        what: what the file is, for the "cannot read {what}" message.
+        from_dict: validates the parsed document (raw, path) into the result.
+
+    Raises:
+        ParamsError: the file is unreadable, not YAML or invalid.
+    """
+    p = Path(path) if path is not None else default
+    return from_dict(read_yaml(p, ParamsError, what), str(p))

@@ -11,8 +11,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from plant.params.loader import PARAMS_DIR, ParamsError, _leaf
-from plant.params.yaml_file import read_yaml
+from plant.params.loader import PARAMS_DIR, ParamsError, _leaf, load_yaml_file
 
 DEFAULT_SENSORS = PARAMS_DIR / "sensors.yaml"
 GROUPS: dict[str, str] = {  # group -> unit of the measured quantity
@@ -149,8 +148,7 @@ def load_sensors(path: str | Path | None = None) -> SensorParams:
     Raises:
         ParamsError: the file is unreadable, not YAML or invalid.
     """
-    p = Path(path) if path is not None else DEFAULT_SENSORS
-    return sensors_from_dict(read_yaml(p, ParamsError, "sensor file"), str(p))
+    return load_yaml_file(path, DEFAULT_SENSORS, "sensor file", sensors_from_dict)
 
 
 _check_fields()

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from plant.params import DEFAULT_PARAMS, UNLOADED_PARAMS, ParamsError, load_params
-from plant.params.loader import params_from_dict
+from plant.params.loader import load_yaml_file, params_from_dict
 
 
 @pytest.fixture()
@@ -67,3 +67,9 @@ def test_bad_values_name_the_key(raw, mutate, message):
 def test_unreadable_file_names_the_file(tmp_path):
     with pytest.raises(ParamsError, match="nope.yaml"):
         load_params(tmp_path / "nope.yaml")
+
+
+def test_load_yaml_file_defaults_and_names_what_it_reads(tmp_path):
+    assert load_yaml_file(None, DEFAULT_PARAMS, "x", params_from_dict) == load_params()
+    with pytest.raises(ParamsError, match=r"nope\.yaml: cannot read thing file"):
+        load_yaml_file(tmp_path / "nope.yaml", DEFAULT_PARAMS, "thing file", params_from_dict)
