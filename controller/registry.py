@@ -72,7 +72,7 @@ def _mpc_preview(kind: str) -> Factory:
     def factory(params: TruckParams, design: Any = None) -> Controller:
         """The preview MPC for truck ``params``; ``design``: options dict, TruckParams or None."""
         from controller.mpc import make_mpc
-        from controller.mpc.formulation import PRESETS
+        from controller.mpc.settings import PRESETS
 
         opts = dict(design) if isinstance(design, dict) else (
             {} if design is None else {"design_params": design})

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from controller.mpc.formulation import TUNED_WEIGHTS
+from controller.mpc.settings import TUNED_WEIGHTS
 from plant.params import load_params
 
 

@@ -51,7 +51,7 @@ def _builders() -> dict[str, Callable[..., Controller]]:
     from controller.baselines.hybrid import HybridController
     from controller.baselines.sh_add import ShAddController
     from controller.baselines.skyhook import SkyhookController
-    from controller.mpc.formulation import Weights
+    from controller.mpc.settings import Weights
 
     def sky(p: TruckParams, ratio: float, cp: float) -> Controller:
         c = SkyhookController(p)
@@ -217,7 +217,7 @@ def mpc_stage_cost(states: np.ndarray, forces: np.ndarray, tyre_forces: np.ndarr
     semi-active system (accelerations are the model's, from the measured state and force).
     """
     from controller.design_model import Y_TIRE, build_design_model
-    from controller.mpc.formulation import Weights
+    from controller.mpc.settings import Weights
 
     model = build_design_model(design if design is not None else load_params())
     sys = model.relative(cb=0.0)
@@ -235,7 +235,7 @@ def mpc_objective_on_plant(params: TruckParams, excitation: Any, controller: Con
                            iso: bool = False) -> float:
     """Mean MPC stage cost over the controller samples at t >= t_start of a closed-loop run.
 
-    weights: controller.mpc.formulation.Weights (default Table B.1). ``iso``: add the
+    weights: controller.mpc.settings.Weights (default Table B.1). ``iso``: add the
     ISO-filtered b-pillar terms (Weights.iso_outputs; controller.mpc.objective.iso_terms, the
     filter fits of the prediction run over the measured states); without them only the 21
     design-model outputs are scored.
@@ -248,8 +248,8 @@ def mpc_objective_on_plant(params: TruckParams, excitation: Any, controller: Con
     TF = np.column_stack([np.interp(tc, tr.t, tr.tire_force_dyn[:, i]) for i in range(4)])
     cost = mpc_stage_cost(X, F, TF, design, weights)
     if iso:
-        from controller.mpc.formulation import Weights
         from controller.mpc.objective import iso_terms
+        from controller.mpc.settings import Weights
 
         cost = cost + iso_terms(X, F, DT_CTRL, weights or Weights(), design)
     win = tc >= tr.t_start

@@ -37,7 +37,7 @@ import scipy.linalg
 
 from controller.baselines.common import BaselineBase, options_from
 from controller.design_model import DesignModel
-from controller.mpc.formulation import Weights
+from controller.mpc.settings import Weights
 from plant.params import TruckParams
 from plant.state import Measurement
 

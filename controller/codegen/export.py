@@ -98,7 +98,8 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
     nz = f.n_internal
     e.ints.update(NX=f.nx, NZ=nz, NU=f.n_u, NH=st.nu, NY4=4 * st.ny, NPASS=f.A_plus.shape[0],
                   NGROUPS=f.n_groups, R=f.rows_per_group, NCHORD=len(f.inner.a),
-                  RS_MAX=st.rs_rows_max, N_ITER=solver.n_max)
+                  RS_MAX=st.rs_rows_max, N_ITER=solver.n_max,
+                  U0_EXACT=int(st.u0_region == "exact"))
     e.floats.update(
         MU=solver.mu, ETA=solver.eta, KAPPA=st.kappa, OVERLAP=st.overlap,
         MIN_BOX_WIDTH=st.min_box_width, U_MAX=f.u_max,
@@ -106,7 +107,9 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
         REG_CMIN=f.region.c_min, REG_CMAX=f.region.c_max, REG_FMAX=f.region.f_max,
         SAFE_FORCE_MAX=limits.force_max, SAFE_RATE_MAX=limits.force_rate_max,
         SAFE_C_PASS=limits.passive_coefficient, SAFE_REGION_TOL=limits.region_tolerance,
-        CYCLE_TIME=limits.cycle_time)
+        CYCLE_TIME=limits.cycle_time,
+        U0_FMAX_N=f.region.f_max / f.u_max, U0_CMAX_F=f.region.c_max / f.region.f_max,
+        U0_MARGIN_N=st.u0_margin / f.u_max)
     a = e.arrays
     a["A_tau"], a["B_tau"] = f.A_tau, f.B_tau
     a["A_rest_z"], a["B_rest_z"] = f._A_rest[N_STATES:], f._B_rest[N_STATES:]

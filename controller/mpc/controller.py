@@ -21,10 +21,11 @@ import numpy as np
 
 from controller.design_model import DesignModel, DesignOptions, build_design_model
 from controller.mpc.daqp_solver import DaqpSolver
-from controller.mpc.formulation import PRESETS, TUNED_SETTINGS, MpcFormulation, MpcSettings
+from controller.mpc.formulation import MpcFormulation
 from controller.mpc.ipm import InteriorPointSolver, SolveResult
 from controller.mpc.osqp_solver import OsqpSolver
 from controller.mpc.prediction import RoadEstimator
+from controller.mpc.settings import PRESETS, TUNED_SETTINGS, MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.params import TruckParams, load_params
 from plant.state import Measurement

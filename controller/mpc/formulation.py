@@ -38,7 +38,8 @@ Readings of the garbled equations:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -49,122 +50,12 @@ from controller.design_model import (
     StateSpace,
 )
 from controller.mpc.augment import pad_outputs, with_iso_filters, with_lag
-from controller.mpc.prediction import TAILS, RoadSettings, prediction_model
+from controller.mpc.prediction import prediction_model
 from controller.mpc.preview import discretise_input as _discretise_input
 from controller.mpc.preview import preview_steps, road_columns
+from controller.mpc.settings import MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.state import DEFL, DEFL_RATE
-
-
-@dataclass(frozen=True)
-class Weights:
-    """Penalty weights of Table B.1 (applied to the normalised outputs, squared in Eq. 3.7)."""
-
-    u: float = 1.0
-    defl: float = 0.0
-    dvel: float = 0.0
-    tire: tuple[float, float, float, float] = (2.5, 2.5, 1.0, 1.0)
-    cab_z: float = 0.3
-    cab_z_rate: float = 1.0
-    cab_z_acc: float = 18.0
-    cab_roll: float = 10.0
-    cab_pitch: float = 1.0
-    chassis_roll_acc: float = 1.0
-    chassis_pitch_acc: float = 1.0
-    bpillar_z_acc: float = 0.0  # our extension (b-pillar point, where comfort is measured)
-    bpillar_x_acc: float = 0.0
-    bpillar_z_wk: float = 0.0  # ISO 2631 Wk-weighted b-pillar z acc. (needs iso_filters)
-    bpillar_x_wd: float = 0.0  # ISO 2631 Wd-weighted b-pillar x acc. (needs iso_filters)
-
-    def outputs(self) -> np.ndarray:
-        """(21,) weights in design_model.OUTPUT_NAMES order."""
-        return np.array([self.defl] * 4 + [self.dvel] * 4 + list(self.tire)
-                        + [self.cab_z, self.cab_z_rate, self.cab_z_acc, self.cab_roll,
-                           self.cab_pitch, self.chassis_roll_acc, self.chassis_pitch_acc,
-                           self.bpillar_z_acc, self.bpillar_x_acc])
-
-    def iso_outputs(self) -> np.ndarray:
-        """(2,) weights of the ISO-filtered b-pillar outputs (MpcSettings.iso_filters)."""
-        return np.array([self.bpillar_z_wk, self.bpillar_x_wd])
-
-
-@dataclass(frozen=True)
-class MpcSettings:
-    """Controller parameters (Appendix B defaults) and our implementation choices."""
-
-    ts: float = 0.005  # s, sampling time
-    tau_c: float = 0.005  # s, computational delay
-    nu: int = 7  # input horizon
-    ny: int = 400  # output horizon
-    mu: float = 0.1  # barrier weight (Eq. 3.11), fixed
-    eta: float = 0.95  # fraction to the boundary (Eq. 3.21, 3.25)
-    n_max: int = 8  # Newton iterations
-    kappa: float = 0.9  # rattle-space inclusion threshold (Section 3.2.4)
-    weights: Weights = field(default_factory=Weights)
-    chord_fractions: tuple[float, ...] = (0.6, 0.9)  # upper-limit chord nodes, F(v_j)/f_max
-    overlap: float = 0.005  # eps, normalised force (x u_max N) for steps k >= 1
-    rs_rows_max: int = 16  # most rattle-space rows in one QP
-    rs_margin: float = 0.0  # m, subtracted from the rattle space (bump-stop onset)
-    min_box_width: float = 1e-4  # normalised; narrower u_0 boxes are widened (then clipped)
-    damper_lag: bool = True  # model the damper's first-order force lag (dampers.time_constant)
-    # What the passivity rows of steps k >= 1 constrain (Eq. 3.6): 'demand' (the thesis: the
-    # optimised input u_k at v_k) or 'force' (ours, needs damper_lag: the lagged force w_k,
-    # the force the damper really applies, at v_k, for k = 1..Nu; see _passivity_rows).
-    passivity_on: str = "demand"
-    iso_filters: bool = False  # append ISO 2631 Wk/Wd filters of the b-pillar accelerations
-    # Beyond-thesis prediction (controller/mpc/prediction.py): the law assumed for k > Nu
-    # ('passive': Eq. 3.2, c_b = 1; 'lq': the unconstrained LQ of these weights, Eq. T.1) with
-    # its input-weight factor and stand-in weight of the ISO b-pillar terms; road-force states.
-    tail: str = "passive"
-    tail_r_scale: float = 10.0
-    tail_bpillar_scale: float = 0.5
-    road: RoadSettings | None = None
-    preview_s: float = 0.0  # s, road-force preview over the horizon (0: none; preview.py)
-
-    def __post_init__(self) -> None:
-        if self.passivity_on not in ("demand", "force") or (
-                self.passivity_on == "force" and not self.damper_lag):
-            raise ValueError(f"MpcSettings: passivity_on must be 'demand' or 'force' (the "
-                             f"latter with damper_lag), got {self.passivity_on!r}, "
-                             f"damper_lag={self.damper_lag}")
-        if self.tail not in TAILS or self.tail_r_scale <= 0 or self.tail_bpillar_scale < 0:
-            raise ValueError(f"MpcSettings: tail must be one of {', '.join(TAILS)} with "
-                             f"tail_r_scale > 0, tail_bpillar_scale >= 0; got {self.tail!r}, "
-                             f"{self.tail_r_scale}, {self.tail_bpillar_scale}")
-        if not (0 < self.ts and 0 <= self.tau_c and self.nu >= 1 and self.ny > self.nu):
-            raise ValueError(f"MpcSettings: need ts > 0, tau_c >= 0, 1 <= nu < ny; got {self}")
-        if not (0 < self.eta < 1 and 0 < self.kappa <= 1 and self.mu > 0 and self.n_max >= 0):
-            raise ValueError("MpcSettings: need 0 < eta < 1, 0 < kappa <= 1, mu > 0, n_max >= 0")
-        fr = np.asarray(self.chord_fractions)
-        if fr.size == 0 or np.any(np.diff(fr) <= 0) or fr[0] <= 0 or fr[-1] >= 1:
-            raise ValueError(f"MpcSettings.chord_fractions must increase in (0, 1): {fr}")
-
-
-# Appendix B exactly (no damper lag, no ISO filters, Table B.1 weights).
-THESIS_SETTINGS = MpcSettings(damper_lag=False, iso_filters=False)
-# Our tuning on the random road (docs/control.md): damper lag and ISO-weighted b-pillar
-# accelerations in the objective, cab z'' weight reduced; Table B.1 otherwise; the LQ tail law
-# beyond the input horizon (controller/mpc/prediction.py, Eq. T.1) instead of the passive truck,
-# barrier weight mu = 0.05 (Appendix B: 0.1).
-TUNED_WEIGHTS = Weights(cab_z_acc=5.0, bpillar_z_wk=30.0, bpillar_x_wd=18.0)
-# Chord nodes up to 0.99 f_max (the inner region's cap; (0.6, 0.9) caps at 0.9 f_max).
-FULL_RANGE_CHORDS = (0.5, 0.8, 0.93, 0.99)
-TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WEIGHTS,
-                             tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05,
-                             chord_fractions=FULL_RANGE_CHORDS)
-# The MPC with 0.3 s of road preview (controller/mpc/preview.py; mpc-oracle, mpc-preview,
-# mpc-preview-wheelbase): 0.3 s covers the wheelbase at 70 km/h (0.2 s) and what the preview
-# sensor still sees after its worst-case age (docs/preview.md). With the road known, lower
-# b-pillar weights (Wk 20, Wd 9) do better on the random road (docs/control.md, "Headroom").
-PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
-PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
-# mpc-preview's weights: the sensor's road (the MAP road of controller/mpc/road_estimate.py)
-# keeps the preview preset's Wd 9 and asks for tyre weights x1.8 of the tuned ones
-# (4.5, 4.5, 1.8, 1.8), to hold the front tyre force (docs/control.md, tuned on seeds 10-11).
-PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, tire=(4.5, 4.5, 1.8, 1.8))
-PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
-PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
-           "preview-sensor": PREVIEW_SENSOR_SETTINGS}
 
 
 @dataclass(frozen=True)
@@ -205,17 +96,24 @@ class InnerRegion:
         return lo, hi
 
 
-def _inner_box(v: float, cmin: float, cap: float,
-               chords: list[tuple[float, float]]) -> tuple[float, float]:
-    """(lo, hi) of the inner region at damper velocity ``v`` (m/s), normalised force:
-    |u| in [c_min |v|, min(chords, cap)] on the passive side (``MpcFormulation.u0_box``)."""
+def _box_at(v: float, cmin: float, cap: float, chords: list[tuple[float, float]],
+            exact: tuple[float, float, float] | None) -> tuple[float, float]:
+    """(lo, hi) of u_0 at damper velocity ``v`` (m/s), normalised force, on the passive side:
+    |u| in [c_min |v|, min(chords, cap)] (the inner region), or with ``exact`` = (f_max,
+    c_max / f_max, margin) (normalised, s/m, normalised) the upper limit f_max tanh(c_max |v| /
+    f_max) - margin, not below the lower one (``MpcFormulation.u0_box``)."""
     sv = abs(v)
     lo_m = cmin * sv
-    hi_m = cap
-    for a, b in chords:
-        c = a + b * sv
-        if c < hi_m:
-            hi_m = c
+    if exact is None:
+        hi_m = cap
+        for a, b in chords:
+            c = a + b * sv
+            if c < hi_m:
+                hi_m = c
+    else:
+        hi_m = exact[0] * math.tanh(exact[1] * sv) - exact[2]
+        if hi_m < lo_m:
+            hi_m = lo_m
     return (-hi_m, -lo_m) if v >= 0 else (lo_m, hi_m)
 
 
@@ -451,6 +349,9 @@ class MpcFormulation:
         self._neg_b_pass_n = (-self.b_pass_n).tolist()
         self._box_chords = list(zip((self._chord_a - st.overlap).tolist(),
                                     self._chord_b.tolist(), strict=True))
+        reg = self.region
+        self._u0_exact = (None if st.u0_region == "inner" else
+                          (reg.f_max / um, reg.c_max / reg.f_max, st.u0_margin / um))
         self._Mvx_1 = np.ascontiguousarray(self.Mvx[4:])
         self._MvU_10 = np.ascontiguousarray(self.MvU[4:, :4])
         self._MvU_11 = np.ascontiguousarray(self.MvU[4:, 4:])
@@ -506,20 +407,21 @@ class MpcFormulation:
                                                                                np.ndarray]:
         """(lo, hi) (4,) each, / u_max: bounds of the sent input u_0 (Eq. 3.6 at k = 0).
 
-        The inner region at the predicted velocity v_pred (4,) m/s, intersected with the one at
+        The region of ``settings.u0_region`` (the inner one, or the exact upper limit less
+        ``u0_margin``) at the predicted velocity v_pred (4,) m/s, intersected with the one at
         the measured velocity v_meas (4,) m/s (that one alone where the intersection is empty,
         i.e. the velocity changes sign within tau_c; None: v_pred only). Computed on Python
         floats (the same IEEE operations as the vectorised form in controller/mpc/reference.py,
         without the numpy call overhead); finite input."""
         wmin = self.settings.min_box_width
-        chords, cmin, cap = self._box_chords, self._cmin_n, self._cap_n
+        chords, cmin, cap, exact = self._box_chords, self._cmin_n, self._cap_n, self._u0_exact
         vp = np.asarray(v_pred, dtype=float).tolist()
         vm = None if v_meas is None else np.asarray(v_meas, dtype=float).tolist()
         lo_a, hi_a = np.empty(len(vp)), np.empty(len(vp))
         for i, v in enumerate(vp):
-            lo, hi = _inner_box(v, cmin, cap, chords)
+            lo, hi = _box_at(v, cmin, cap, chords, exact)
             if vm is not None:  # intersect with the box at the measured velocity
-                lo2, hi2 = _inner_box(vm[i], cmin, cap, chords)
+                lo2, hi2 = _box_at(vm[i], cmin, cap, chords, exact)
                 lo_i, hi_i = max(lo, lo2), min(hi, hi2)
                 lo, hi = (lo_i, hi_i) if hi_i - lo_i >= wmin else (lo2, hi2)
             if hi - lo < wmin:  # widen (the final saturation catches the excess)

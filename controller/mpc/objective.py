@@ -19,7 +19,7 @@ import scipy.linalg
 
 from controller.design_model import build_design_model
 from controller.mpc.augment import WD_FIT, WK_FIT, Y_BP_X, Y_BP_Z, tf2ss
-from controller.mpc.formulation import Weights
+from controller.mpc.settings import Weights
 from plant.params import TruckParams, load_params
 
 

@@ -11,6 +11,7 @@ Equation readings are those of controller/mpc/formulation.py and controller/mpc/
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -72,8 +73,13 @@ def _u0_box(f: MpcFormulation, v_pred: np.ndarray, v_meas: np.ndarray | None
     v = v_pred if v_meas is None else np.concatenate([v_pred, v_meas])
     sv = np.abs(v)
     lo_m = f._cmin_n * sv
-    hi_m = np.minimum(np.min((f._chord_a - f.settings.overlap)
-                             + f._chord_b * sv[:, None], axis=1), f._cap_n)
+    if f.settings.u0_region == "exact":  # libm's tanh, as the formulation and the C
+        reg, um = f.region, f.u_max
+        th = np.array([math.tanh(x) for x in (reg.c_max / reg.f_max) * sv])
+        hi_m = np.maximum((reg.f_max / um) * th - f.settings.u0_margin / um, lo_m)
+    else:
+        hi_m = np.minimum(np.min((f._chord_a - f.settings.overlap)
+                                 + f._chord_b * sv[:, None], axis=1), f._cap_n)
     pos = v >= 0
     lo = np.where(pos, -hi_m, lo_m)
     hi = np.where(pos, -lo_m, hi_m)

@@ -126,7 +126,7 @@ def build_controller(run: RunSpec, params: Any, design: Any = None,
     if c.name in MPC_FAMILY and (c.options or c.weights):
         spec = {**c.options, "design_params": design}
         if c.weights:
-            from controller.mpc.formulation import PRESETS
+            from controller.mpc.settings import PRESETS
 
             base = PRESETS[spec.get("preset", MPC_DEFAULT_PRESET.get(c.name, "tuned"))]
             w: dict[str, Any] = {k: tuple(float(x) for x in v) if isinstance(v, list)

@@ -234,7 +234,7 @@ def _known() -> tuple[str, ...]:
 
 
 def _weights_fields() -> dict[str, Any]:
-    from controller.mpc.formulation import Weights
+    from controller.mpc.settings import Weights
 
     return {f.name: f for f in fields(Weights)}
 
@@ -278,7 +278,7 @@ def _controller(value: Any, where: str) -> list[ControllerVariant]:
             for j, x in enumerate(v):
                 _check_type(x, _NUM, f"{where}.options.{k}[{j}]")
     if "preset" in options:
-        from controller.mpc.formulation import PRESETS
+        from controller.mpc.settings import PRESETS
 
         if options["preset"] not in PRESETS:
             raise SpecError(f"{where}.options.preset: must be one of {', '.join(PRESETS)}, "

@@ -328,7 +328,7 @@ def _registered() -> tuple[str, ...]:
 
 
 def _preset_weight(family: Family, key: str) -> Any:
-    from controller.mpc.formulation import PRESETS, Weights
+    from controller.mpc.settings import PRESETS, Weights
 
     preset = family.options.get("preset", "tuned")
     if preset not in PRESETS:

@@ -24,7 +24,7 @@ from controller.codegen.ctypes_controller import CController
 from controller.codegen.reference import PythonStep
 from controller.daemon.safety import SafetyModel
 from controller.mpc.controller import MpcController
-from controller.mpc.formulation import THESIS_SETTINGS, TUNED_SETTINGS
+from controller.mpc.settings import THESIS_SETTINGS, TUNED_SETTINGS
 from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperCommand, TruckStateFrame
 from dbc.e2e import p11_crc

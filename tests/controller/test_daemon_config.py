@@ -96,7 +96,7 @@ def test_actuation_timing_agrees_across_daemon_plant_mpc_and_offline_loop():
 
     from controller.daemon.main import timing_mismatch
     from controller.daemon.worker import controller_timing
-    from controller.mpc.formulation import MpcSettings
+    from controller.mpc.settings import MpcSettings
     from controller.registry import make_controller
     from dbc.database import CYCLE
     from hil.offline import run_closed_loop

@@ -7,8 +7,9 @@ import scipy.optimize
 
 from controller.design_model import build_design_model
 from controller.mpc.daqp_solver import DaqpSolver, WorkingSet
-from controller.mpc.formulation import MpcFormulation, MpcSettings
+from controller.mpc.formulation import MpcFormulation
 from controller.mpc.ipm import InteriorPointSolver
+from controller.mpc.settings import MpcSettings
 from controller.registry import make_controller
 from plant.damper_region import PassivityRegion
 from plant.params import load_params

@@ -5,9 +5,10 @@ import pytest
 import scipy.optimize
 
 from controller.design_model import build_design_model
-from controller.mpc.formulation import MpcFormulation, MpcSettings
+from controller.mpc.formulation import MpcFormulation
 from controller.mpc.ipm import InteriorPointSolver
 from controller.mpc.osqp_solver import OsqpSolver
+from controller.mpc.settings import MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.params import load_params
 

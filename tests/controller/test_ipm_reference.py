@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from controller.mpc import MpcController
-from controller.mpc.formulation import THESIS_SETTINGS, TUNED_SETTINGS
 from controller.mpc.ipm import InteriorPointSolver
 from controller.mpc.osqp_solver import OsqpSolver
 from controller.mpc.reference import (
@@ -20,6 +19,7 @@ from controller.mpc.reference import (
     reference_controller,
     reference_qp,
 )
+from controller.mpc.settings import THESIS_SETTINGS, TUNED_SETTINGS
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.params import load_params
 from plant.scenarios import build_scenario

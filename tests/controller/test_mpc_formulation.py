@@ -6,7 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.design_model import build_design_model
-from controller.mpc.formulation import InnerRegion, MpcFormulation, MpcSettings
+from controller.mpc.formulation import InnerRegion, MpcFormulation
+from controller.mpc.settings import MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.params import load_params
 

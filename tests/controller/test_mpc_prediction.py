@@ -9,13 +9,14 @@ import pytest
 
 from controller.design_model import build_design_model
 from controller.mpc.controller import MpcController
-from controller.mpc.formulation import MpcFormulation, MpcSettings, Weights
+from controller.mpc.formulation import MpcFormulation
 from controller.mpc.prediction import (
     PredictionModel,
     RoadSettings,
     lq_tail_gain,
     prediction_model,
 )
+from controller.mpc.settings import MpcSettings, Weights
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.damper_region import PassivityRegion
 from plant.params import load_params

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from controller.design_model import build_design_model
-from controller.mpc.formulation import MpcFormulation, MpcSettings
+from controller.mpc.formulation import MpcFormulation
+from controller.mpc.settings import MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.params import load_params
 

@@ -7,7 +7,6 @@ import pytest
 from scipy.integrate import quad
 
 from controller.mpc.controller import MpcController, attach_preview, make_mpc
-from controller.mpc.formulation import PREVIEW_SENSOR_SETTINGS
 from controller.mpc.road_estimate import (
     SmoothedPreview,
     SmootherSettings,
@@ -15,6 +14,7 @@ from controller.mpc.road_estimate import (
     smooth_heights,
 )
 from controller.mpc.road_map import LookAheadPreview
+from controller.mpc.settings import PREVIEW_SENSOR_SETTINGS
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.params import load_params
 from plant.preview import ORACLE_PREVIEW, PreviewSensor, RoadPreview, load_preview

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from controller.mpc.controller import MpcController, attach_preview
-from controller.mpc.formulation import PREVIEW_SETTINGS
 from controller.mpc.road_map import RoadMap, _hold_fill
+from controller.mpc.settings import PREVIEW_SETTINGS
 from controller.registry import make_controller
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.params import load_params

@@ -421,7 +421,7 @@ def test_evaluate_layout_over_seeds_matches_evaluate_per_seed():
 
 
 def test_weights_and_options_reach_the_controller():
-    from controller.mpc.formulation import THESIS_SETTINGS
+    from controller.mpc.settings import THESIS_SETTINGS
     from hil.campaign.engine import build_controller
     from plant.params import load_params
 

@@ -20,8 +20,8 @@ from plant.params import load_params
 
 @pytest.mark.parametrize("solver, name", [("ipm", "mpc"), ("osqp", "mpc-osqp")])
 def test_weight_override_reaches_the_mpc_settings(solver, name):
-    from controller.mpc.formulation import PRESETS
     from controller.mpc.osqp_solver import OsqpSolver
+    from controller.mpc.settings import PRESETS
 
     p = load_params()
     for preset in ("thesis", "tuned"):
@@ -55,7 +55,7 @@ def swept():
 
 def test_sweep_json_equals_the_direct_loop(swept):
     from controller.mpc import MpcController
-    from controller.mpc.formulation import PRESETS
+    from controller.mpc.settings import PRESETS
     from hil.commands.simulate import DT_CTRL, TAU_C
     from hil.metrics import change_pct, compute_metrics
     from hil.offline import PLANT_DT, run_closed_loop

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controller.mpc.formulation import Weights
+from controller.mpc.settings import Weights
 from hil.tuning import Record, mpc_stage_cost, select, summarise
 from plant.params import load_params
 

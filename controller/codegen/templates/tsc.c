@@ -92,7 +92,8 @@ static double chord_min(double s, double a_shift)
     return m;
 }
 
-/* MpcFormulation.u0_box: bounds of the sent input from the predicted and measured velocity. */
+/* MpcFormulation.u0_box: bounds of the sent input from the predicted and measured velocity
+ * (TSC_U0_EXACT: the region's own upper limit less the margin, else the inner region). */
 static void u0_box(const double vp[4], const double vm[4], double lo_out[4], double hi_out[4])
 {
     double lo[8], hi[8];
@@ -101,7 +102,11 @@ static void u0_box(const double vp[4], const double vm[4], double lo_out[4], dou
         double v = (i < 4) ? vp[i] : vm[i - 4];
         double sv = fabs(v);
         double lo_m = TSC_CMIN_N * sv;
+#if TSC_U0_EXACT
+        double hi_m = dmax(TSC_U0_FMAX_N * tanh(TSC_U0_CMAX_F * sv) - TSC_U0_MARGIN_N, lo_m);
+#else
         double hi_m = dmin(chord_min(sv, TSC_OVERLAP), TSC_CAP_N);
+#endif
         if (v >= 0.0) {
             lo[i] = -hi_m;
             hi[i] = -lo_m;
