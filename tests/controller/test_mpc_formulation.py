@@ -159,6 +159,41 @@ def test_settings_validation():
         MpcSettings(nu=10, ny=5)
 
 
+def test_u0_region_validation():
+    with pytest.raises(ValueError, match="u0_region must be one of inner, exact.*'outer'"):
+        MpcSettings(u0_region="outer")
+    with pytest.raises(ValueError, match="u0_margin"):
+        MpcSettings(u0_region="exact", u0_margin=float("nan"))
+    with pytest.raises(ValueError, match="u0_margin"):
+        MpcSettings(u0_margin=-1.0)
+
+
+def test_exact_u0_box_is_the_region_less_the_margin_and_contains_the_inner_one():
+    """u0_region='exact': |u_0| up to f_max tanh(c_max |v| / f_max) - margin (N, computed here
+    from the region's parameters), from c_min |v|, on the passive side; it contains the inner
+    box (chords and cap) and lies inside the damper's region at the same velocity."""
+    inner = MpcFormulation(build_design_model(PARAMS), REGION, MpcSettings(nu=3, ny=60))
+    exact = MpcFormulation(build_design_model(PARAMS), REGION,
+                           MpcSettings(nu=3, ny=60, u0_region="exact", u0_margin=20.0))
+    v = np.array([0.03, -0.1, 0.35, -1.2])  # m/s
+    lo, hi = (b * exact.u_max for b in exact.u0_box(v, None))
+    mag_hi = 15500.0 * np.tanh(50000.0 * np.abs(v) / 15500.0) - 20.0  # plant/params: f_max, c_max
+    assert (REGION.f_max, REGION.c_max) == (15500.0, 50000.0)
+    np.testing.assert_allclose(np.where(v > 0, -lo, hi), mag_hi, rtol=1e-12)
+    np.testing.assert_allclose(np.where(v > 0, -hi, lo), REGION.c_min * np.abs(v), rtol=1e-12)
+    ilo, ihi = (b * inner.u_max for b in inner.u0_box(v, None))
+    assert np.all(lo <= ilo + 1e-9) and np.all(hi >= ihi - 1e-9)
+    assert np.all(np.where(v > 0, -lo, hi) > np.where(v > 0, -ilo, ihi) + 20.0)  # strictly more
+    far = np.where(v > 0, lo, hi)  # the edge of largest |u|: 20 N inside the region
+    np.testing.assert_allclose(REGION.margin(v, far), 20.0, atol=1e-6)
+    assert np.all(REGION.margin(v, np.where(v > 0, hi, lo)) >= -1e-6)
+    # measured and predicted velocity of opposite sign: the measured one's box alone, as inner
+    lo_m, hi_m = exact.u0_box(v, -v)
+    lo_alone, hi_alone = exact.u0_box(-v, None)
+    np.testing.assert_array_equal(lo_m, lo_alone)
+    np.testing.assert_array_equal(hi_m, hi_alone)
+
+
 def test_iso_filter_outputs_are_the_weighted_bpillar_accelerations():
     """With iso_filters the two appended outputs are W_k(s) and W_d(s) times the b-pillar z''
     and x'' outputs (checked at a few frequencies against the fits' polynomials), and the
