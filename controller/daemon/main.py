@@ -43,27 +43,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", help="override estimation.sensors (sensor set YAML)")
 
 
-def _overrides(args: argparse.Namespace) -> dict[str, dict]:
-    o: dict[str, dict] = {}
+# command-line option (argparse dest) -> the config section and key it overrides
+CLI_OVERRIDES: tuple[tuple[str, str, str], ...] = (
+    ("interface", "bus", "interface"), ("channel", "bus", "channel"),
+    ("bitrate", "bus", "bitrate"), ("bus_backend", "bus", "backend"),
+    ("controller", "controller", "name"), ("design_params", "controller", "design_params"),
+    ("metrics_port", "observability", "metrics_port"),
+    ("log_level", "observability", "log_level"),
+    ("summary_json", "observability", "summary_json"),
+    ("sched_fifo", "realtime", "sched_fifo"), ("duration", "testing", "max_seconds"),
+    ("estimator", "estimation", "estimator"), ("sensors", "estimation", "sensors"),
+)
 
-    def put(sec: str, key: str, val) -> None:
-        """Override ``sec``.``key`` with ``val`` unless it is None (option not given)."""
+
+def _overrides(args: argparse.Namespace) -> dict[str, dict]:
+    """{section: {key: value}} of the options given (not None), by CLI_OVERRIDES."""
+    o: dict[str, dict] = {}
+    for dest, sec, key in CLI_OVERRIDES:
+        val = getattr(args, dest, None)
         if val is not None:
             o.setdefault(sec, {})[key] = val
-
-    put("bus", "interface", getattr(args, "interface", None))
-    put("bus", "channel", getattr(args, "channel", None))
-    put("bus", "bitrate", getattr(args, "bitrate", None))
-    put("bus", "backend", getattr(args, "bus_backend", None))
-    put("controller", "name", getattr(args, "controller", None))
-    put("controller", "design_params", getattr(args, "design_params", None))
-    put("observability", "metrics_port", getattr(args, "metrics_port", None))
-    put("observability", "log_level", getattr(args, "log_level", None))
-    put("observability", "summary_json", getattr(args, "summary_json", None))
-    put("realtime", "sched_fifo", getattr(args, "sched_fifo", None))
-    put("testing", "max_seconds", getattr(args, "duration", None))
-    put("estimation", "estimator", getattr(args, "estimator", None))
-    put("estimation", "sensors", getattr(args, "sensors", None))
     return o
 
 

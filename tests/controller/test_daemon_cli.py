@@ -102,3 +102,33 @@ def test_force_max_off_the_grid_exit_2_names_the_key_and_value(tmp_path):
     out, err = p.communicate(timeout=60)
     assert p.returncode == 2, err
     assert "safety.force_max = 15500.0 N is not on the DBC's force grid" in err
+
+
+def test_every_override_option_reaches_its_config_key_and_absent_ones_none():
+    """Each option of CLI_OVERRIDES parses into its section.key; options not given override
+    nothing; every section.key is a field of DaemonConfig."""
+    import argparse
+    import dataclasses
+
+    from controller.daemon.config import DaemonConfig
+    from controller.daemon.main import CLI_OVERRIDES, _overrides, add_arguments
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert _overrides(p.parse_args([])) == {}
+    argv = ["--interface", "socketcan", "--channel", "can1", "--bitrate", "250000",
+            "--bus-backend", "raw", "--controller", "mpc", "--design-params", "d.yaml",
+            "--metrics-port", "9100", "--log-level", "DEBUG", "--summary-json", "s.json",
+            "--sched-fifo", "--duration", "2.5", "--estimator", "kalman", "--sensors", "x.yaml"]
+    assert _overrides(p.parse_args(argv)) == {
+        "bus": {"interface": "socketcan", "channel": "can1", "bitrate": 250000,
+                "backend": "raw"},
+        "controller": {"name": "mpc", "design_params": "d.yaml"},
+        "observability": {"metrics_port": 9100, "log_level": "DEBUG", "summary_json": "s.json"},
+        "realtime": {"sched_fifo": True}, "testing": {"max_seconds": 2.5},
+        "estimation": {"estimator": "kalman", "sensors": "x.yaml"}}
+    sections = {f.name: f.type for f in dataclasses.fields(DaemonConfig)}
+    for _, sec, key in CLI_OVERRIDES:
+        assert sec in sections, sec
+        section_cls = type(getattr(DaemonConfig(), sec))
+        assert key in {f.name for f in dataclasses.fields(section_cls)}, (sec, key)
