@@ -253,9 +253,11 @@ def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcContro
 
 PREVIEW_KINDS = ("oracle", "sensor", "wheelbase")
 # How the 'sensor' preview turns profiles into the road (docs/control.md, "Headroom"):
-# 'smoothed' the MAP road of controller/mpc/road_estimate.py, 'fused' the cell-wise mean of the
-# profiles (road_map.py).
-ROAD_ESTIMATES = ("smoothed", "fused")
+# 'smoothed' the MAP road of controller/mpc/road_estimate.py with the design road class's
+# prior, 'adaptive' the same with the prior's roughness estimated from the profiles (Eq. R.5:
+# smooth roads keep the sensor's noise out, bumps are rounded more), 'fused' the cell-wise mean
+# of the profiles (road_map.py).
+ROAD_ESTIMATES = ("smoothed", "adaptive", "fused")
 DEFAULT_ROAD_ESTIMATE = "smoothed"
 
 
@@ -275,7 +277,7 @@ def attach_preview(ctrl: MpcController, kind: str,
     Returns:
         ``ctrl``, changed in place.
     """
-    from controller.mpc.road_estimate import SmoothedPreview
+    from controller.mpc.road_estimate import SmoothedPreview, SmootherSettings
     from controller.mpc.road_map import LookAheadPreview, WheelbasePreview
     from plant.preview import DEFAULT_PREVIEW, ORACLE_PREVIEW, load_preview
 
@@ -295,8 +297,10 @@ def attach_preview(ctrl: MpcController, kind: str,
         ctrl.preview_sensor = load_preview(ORACLE_PREVIEW)
     else:
         ctrl.preview_sensor = sensor = load_preview(DEFAULT_PREVIEW)
-        if (road_estimate or DEFAULT_ROAD_ESTIMATE) == "smoothed":
-            ctrl.preview = SmoothedPreview(ctrl, sensor.height_noise)
+        est = road_estimate or DEFAULT_ROAD_ESTIMATE
+        if est in ("smoothed", "adaptive"):
+            ctrl.preview = SmoothedPreview(ctrl, sensor.height_noise, SmootherSettings(
+                adaptive_prior=est == "adaptive"))
         else:
             ctrl.preview = LookAheadPreview(ctrl)
     ctrl.name = f"mpc-{'oracle' if kind == 'oracle' else 'preview'}" + (

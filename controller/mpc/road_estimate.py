@@ -25,6 +25,15 @@ estimated from the measured state (Eq. D.2), w / k_t, at the middle of the last 
 sigma_j = ``state_noise``. That point is also written into the map at once (the road behind
 the front axle, which the rear axle meets, needs no sensor), and anchors the next solve.
 
+With ``adaptive_prior`` the intensity is estimated from the kept profiles themselves instead
+of taken from the road class: the first differences of a profile's points (spacing ds) have
+
+    E[(y_{j+1} - y_j)^2] = q ds + 2 sigma^2                                            (R.5)
+
+so q = max((mean of the squared differences - 2 sigma^2) / ds, q_floor) over every kept
+profile and track. A smooth road (a manoeuvre on flat asphalt) then gets a stiff prior and the
+sensor's noise stays out of the map; a class-B road gets about class B's q.
+
 The MAP heights minimise sum_k (h_{k+1} - h_k)^2 / (q D) + sum_j (y_j - a_j^T h)^2 / sigma_j^2,
 the normal equations
 
@@ -42,6 +51,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,7 +72,9 @@ class SmootherSettings:
     own_road: the front tyres' road from the measured state as points of R.3 (off: it
     measured 0.6 points of az_w worse closed loop, docs/control.md "Headroom"), with
     state_noise (m): its error, measured on the true state (loaded truck, class B, 70 km/h:
-    0.58 / 0.65 mm rms left / right, docs/control.md); own_points: most kept."""
+    0.58 / 0.65 mm rms left / right, docs/control.md); own_points: most kept.
+    adaptive_prior: q of Eq. R.1 from the last q_profiles profiles (Eq. R.5) instead of
+    road_class, not below q_floor (m^2/m)."""
 
     node_spacing: float = 0.25
     road_class: str = "B"
@@ -71,12 +83,17 @@ class SmootherSettings:
     own_road: bool = False
     state_noise: float = 0.0006
     own_points: int = 200
+    adaptive_prior: bool = False
+    q_floor: float = 1e-8
+    q_profiles: int = 25
 
     def __post_init__(self) -> None:
         if not (self.node_spacing > 0 and self.behind >= 0 and self.max_profiles >= 1
-                and self.state_noise > 0 and self.own_points >= 1):
+                and self.state_noise > 0 and self.own_points >= 1 and self.q_floor > 0
+                and self.q_profiles >= 1):
             raise ValueError(f"SmootherSettings: need node_spacing > 0, behind >= 0, "
-                             f"max_profiles >= 1, state_noise > 0, own_points >= 1; got {self}")
+                             f"max_profiles >= 1, state_noise > 0, own_points >= 1, "
+                             f"q_floor > 0, q_profiles >= 1; got {self}")
         road_class_gd(self.road_class)  # raises RoadError naming a bad class
 
 
@@ -91,6 +108,38 @@ def random_walk_intensity(gd_n0: float, n0: float = N0) -> float:
         q, m^2/m.
     """
     return 2.0 * math.pi ** 2 * gd_n0 * n0 ** 2
+
+
+def squared_differences(heights: np.ndarray) -> tuple[float, int]:
+    """(sum of the squared first differences along each track, m^2; their count) of one
+    profile ``heights`` (tracks, n) m: the data of Eq. R.5."""
+    d = np.diff(heights, axis=1)
+    return float(np.sum(d * d)), int(d.size)
+
+
+def profile_intensity(heights: list[np.ndarray], ds: float, sigma: float,
+                      q_floor: float) -> float:
+    """q of Eq. R.1 from noisy profiles by Eq. R.5.
+
+    Args:
+        heights: profiles, each (tracks, n) m at spacing ``ds`` m.
+        sigma: m, the points' white height noise.
+        q_floor: m^2/m, the smallest q returned.
+
+    Returns:
+        q, m^2/m.
+    """
+    return intensity_of([squared_differences(h) for h in heights], ds, sigma, q_floor)
+
+
+def intensity_of(parts: Iterable[tuple[float, int]], ds: float, sigma: float,
+                 q_floor: float) -> float:
+    """Eq. R.5 on ``parts`` = (sum of squared differences m^2, count) per profile, spacing
+    ``ds`` m, noise ``sigma`` m: q (m^2/m), not below ``q_floor``."""
+    total, n = 0.0, 0
+    for sq, k in parts:
+        total, n = total + sq, n + k
+    return max((total / n - 2.0 * sigma ** 2) / ds, q_floor)
 
 
 def smooth_heights(pos: np.ndarray, y: np.ndarray, s_lo: float, n_nodes: int, spacing: float,
@@ -142,6 +191,7 @@ class SmoothedPreview(LookAheadPreview):
         self.q = random_walk_intensity(road_class_gd(st.road_class))
         self.behind = self.offsets[2] + 0.5 * self.slope_ds + st.behind  # m behind the front
         self._kept: deque[tuple[float, float, np.ndarray]] = deque(maxlen=st.max_profiles)
+        self._sq: deque[tuple[float, int]] = deque(maxlen=st.q_profiles)  # Eq. R.5's data
         self.own = WheelbasePreview(ctrl, self.map) if st.own_road else None
         self._own_pts: deque[tuple[float, np.ndarray]] = deque(maxlen=st.own_points)
 
@@ -149,6 +199,7 @@ class SmoothedPreview(LookAheadPreview):
         """Clear the map, the kept profiles and the own points."""
         super().reset()
         self._kept.clear()
+        self._sq.clear()
         self._own_pts.clear()
         if self.own is not None:
             self.own.reset()
@@ -185,6 +236,8 @@ class SmoothedPreview(LookAheadPreview):
             if np.array_equal(p[2], heights):
                 del kept[i]
                 break
+        else:  # a new measurement (not a re-dated copy)
+            self._sq.append(squared_differences(heights))
         kept.append((s0, ds, heights))
         reach = self.map.s - self.behind
         while len(kept) > 1 and kept[0][0] + kept[0][1] * (kept[0][2].shape[1] - 1) < reach:
@@ -200,5 +253,6 @@ class SmoothedPreview(LookAheadPreview):
         D = st.node_spacing
         lo, hi = math.floor(pos.min() / D), math.ceil(pos.max() / D)
         n_nodes = max(hi - lo + 1, 2)
-        h = smooth_heights(pos, y, lo * D, n_nodes, D, self.q, sigma)
+        q = intensity_of(self._sq, ds, self.sigma, st.q_floor) if st.adaptive_prior else self.q
+        h = smooth_heights(pos, y, lo * D, n_nodes, D, q, sigma)
         self.map.write(lo * D, D, h.T)

@@ -10,6 +10,7 @@ from controller.mpc.controller import MpcController, attach_preview, make_mpc
 from controller.mpc.road_estimate import (
     SmoothedPreview,
     SmootherSettings,
+    profile_intensity,
     random_walk_intensity,
     smooth_heights,
 )
@@ -55,6 +56,35 @@ def test_the_synthesised_road_has_the_random_walks_increments():
         d = h[2:] - h[:-2]  # increments over 1 m
         ratio = np.mean(d**2) / random_walk_intensity(road_class_gd("B"))
         assert 0.85 < ratio < 1.02, ratio
+
+
+@pytest.mark.parametrize("road_class", ["A", "B", "C"])
+def test_profile_intensity_recovers_the_road_class_through_the_noise(road_class):
+    """Eq. R.5 on profiles of the plant's class road (1 m spacing, 11 points, two tracks, 3 mm
+    white noise, 8 profiles as kept): the median within 25 % of the class's q (class A's
+    3.2e-6 m^2/m under the noise's 2 sigma^2 = 1.8e-5 m^2 per difference); a flat road gives
+    the floor in most sets and less than 1.5 x class A's q in 90 %."""
+    rng = np.random.default_rng(3)
+    road = iso8608_road(2000.0, road_class=road_class, seed=5)
+    q_true = random_walk_intensity(road_class_gd(road_class))
+    ests = []
+    for start in range(100, 1700, 40):  # 40 sets of 8 profiles, 4 m apart
+        profs = []
+        for k in range(8):
+            x = start + 4.0 * k + np.arange(11.0)
+            h = np.stack([road.height(x, side) for side in (0, 1)])
+            profs.append(h + rng.normal(0.0, 0.003, h.shape))
+        ests.append(profile_intensity(profs, 1.0, 0.003, 1e-8))
+    assert np.median(ests) == pytest.approx(q_true, rel=0.25), (np.median(ests), q_true)
+    flat = [profile_intensity([rng.normal(0.0, 0.003, (2, 11)) for _ in range(8)], 1.0,
+                              0.003, 1e-8) for _ in range(40)]
+    assert np.median(flat) == 1e-8  # most sets: the floor
+    assert np.percentile(flat, 90) < 1.5 * random_walk_intensity(road_class_gd("A"))
+    assert profile_intensity([np.zeros((2, 11))], 1.0, 0.003, 2e-8) == 2e-8
+    # the mean of the squared differences, by hand, on one small profile
+    h = np.array([[0.0, 0.004, 0.001], [0.002, 0.002, -0.001]])
+    want = (np.mean(np.array([0.004, -0.003, 0.0, -0.003]) ** 2) - 2 * 0.001**2) / 0.5
+    assert profile_intensity([h], 0.5, 0.001, 1e-12) == pytest.approx(want, rel=1e-12)
 
 
 def _random_problem(seed: int, n_nodes: int = 12, n_pts: int = 30):
@@ -183,6 +213,39 @@ def test_kept_profiles_reach_the_rear_axle_and_redated_copies_replace():
     assert [p[0] for p in src._kept] == pytest.approx([32.0, 36.0, 40.0, 45.0])
 
 
+def _flat_road_map_rms(ctrl: MpcController) -> float:
+    """RMS height (m) of the map the preview writes from 12 noisy profiles of a flat road
+    (3 mm, 20 m/s, 5 Hz), over the stretch from the rear axle to the profiles' end."""
+    rng = np.random.default_rng(11)
+    for i in range(12):
+        t = 0.2 * i
+        meas = Measurement(t=t, x=np.zeros(22), speed=20.0,
+                           preview=RoadPreview(t=t, ds=1.0,
+                                               heights=rng.normal(0, 0.003, (2, 11))))
+        ctrl.preview.road_forces(meas, ctrl.formulation)
+    m = ctrl.preview.map
+    ahead = np.linspace(-3.8, 9.5, 60)
+    got = np.stack([m.heights(m.s + ahead, np.full(60, j)) for j in (0, 1)])
+    return float(np.sqrt(np.mean(got ** 2)))
+
+
+def test_adaptive_prior_keeps_the_noise_of_a_flat_road_out_of_the_map():
+    """road_estimate 'adaptive' (Eq. R.5): on a flat road the map is much flatter than with
+    the class-B prior; on a class-B road its forces are nearly as near the oracle's (the
+    plant's band-limited road has a little less roughness than class B's q)."""
+    def make(est):
+        return attach_preview(MpcController(PARAMS, settings=PREVIEW_SENSOR_SETTINGS),
+                              "sensor", est)
+
+    flat = {est: _flat_road_map_rms(make(est)) for est in ("smoothed", "adaptive")}
+    assert flat["adaptive"] < 0.3 * flat["smoothed"], flat
+    assert make("adaptive").preview.smoother.adaptive_prior
+    assert not make("smoothed").preview.smoother.adaptive_prior
+    errs = {est: _open_loop_errors(make(est), seed=2, duration=8.0).mean()
+            for est in ("smoothed", "adaptive")}  # measured: 2.65 against 2.45 kN
+    assert errs["adaptive"] < 1.15 * errs["smoothed"], errs
+
+
 def test_road_estimate_options_and_errors():
     assert type(attach_preview(MpcController(PARAMS, settings=PREVIEW_SENSOR_SETTINGS),
                                "sensor", "fused").preview) is LookAheadPreview
@@ -200,3 +263,7 @@ def test_road_estimate_options_and_errors():
         SmoothedPreview(ctrl, 0.0)
     with pytest.raises(ValueError, match="node_spacing"):
         SmootherSettings(node_spacing=0.0)
+    with pytest.raises(ValueError, match="q_floor > 0, q_profiles >= 1"):
+        SmootherSettings(q_floor=0.0)
+    with pytest.raises(ValueError, match="q_profiles"):
+        SmootherSettings(q_profiles=0)
