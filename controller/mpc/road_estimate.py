@@ -30,9 +30,9 @@ of taken from the road class: the first differences of a profile's points (spaci
 
     E[(y_{j+1} - y_j)^2] = q ds + 2 sigma^2                                            (R.5)
 
-so q = max((mean of the squared differences - 2 sigma^2) / ds, q_floor) over every kept
-profile and track. A smooth road (a manoeuvre on flat asphalt) then gets a stiff prior and the
-sensor's noise stays out of the map; a class-B road gets about class B's q.
+so q = max((mean of the squared differences - 2 sigma^2) / ds, q_floor) over both tracks of
+the last ``q_profiles`` profiles. A smooth road (a manoeuvre on flat asphalt) then gets a
+stiff prior and the sensor's noise stays out of the map; a class-B road gets about class B's q.
 
 The MAP heights minimise sum_k (h_{k+1} - h_k)^2 / (q D) + sum_j (y_j - a_j^T h)^2 / sigma_j^2,
 the normal equations
@@ -115,21 +115,6 @@ def squared_differences(heights: np.ndarray) -> tuple[float, int]:
     profile ``heights`` (tracks, n) m: the data of Eq. R.5."""
     d = np.diff(heights, axis=1)
     return float(np.sum(d * d)), int(d.size)
-
-
-def profile_intensity(heights: list[np.ndarray], ds: float, sigma: float,
-                      q_floor: float) -> float:
-    """q of Eq. R.1 from noisy profiles by Eq. R.5.
-
-    Args:
-        heights: profiles, each (tracks, n) m at spacing ``ds`` m.
-        sigma: m, the points' white height noise.
-        q_floor: m^2/m, the smallest q returned.
-
-    Returns:
-        q, m^2/m.
-    """
-    return intensity_of([squared_differences(h) for h in heights], ds, sigma, q_floor)
 
 
 def intensity_of(parts: Iterable[tuple[float, int]], ds: float, sigma: float,

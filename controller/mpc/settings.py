@@ -116,7 +116,7 @@ THESIS_SETTINGS = MpcSettings(damper_lag=False, iso_filters=False)
 # barrier weight mu = 0.05 (Appendix B: 0.1).
 TUNED_WEIGHTS = Weights(cab_z_acc=5.0, bpillar_z_wk=30.0, bpillar_x_wd=18.0)
 # Chord nodes up to 0.99 f_max (the inner region's cap; (0.6, 0.9) caps at 0.9 f_max), and
-# the sent input's box at the exact region (the chords lie up to 4 % under it at low |v|).
+# the sent input's box at the exact region (the chords lie up to 420 N under it).
 FULL_RANGE_CHORDS = (0.5, 0.8, 0.93, 0.99)
 TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WEIGHTS,
                              tail="lq", tail_r_scale=10.0, tail_bpillar_scale=0.5, mu=0.05,

@@ -14,7 +14,7 @@ from dbc import database as dbm
 
 # The matching window (periods; dbc/sequence.py): the daemon never answers an older state.
 from dbc.sequence import ALIAS_CYCLES as ALIAS_CYCLES
-from hil.plant_config import CLOCKS
+from hil.plant_config import CLOCKS, NodeConfig
 
 CANDIDATES = 4  # states of one 4-bit sequence considered per command (newest and 3 older)
 _ORDER_COST = 10 ** 6  # an answer before an older one: the daemon answers in order, never
@@ -29,7 +29,7 @@ class AuditWindow(NamedTuple):
 
 
 def clock_window(clock: str, period: float = dbm.CYCLE,
-                 lockstep_wait: float = 1.0) -> AuditWindow:
+                 lockstep_wait: float = NodeConfig.lockstep_wait) -> AuditWindow:
     """The audit window of a run on the plant's ``clock`` ('realtime' or 'lockstep').
 
     Real time: the daemon's age guarantee, ALIAS_CYCLES periods (s), and the receivers'

@@ -26,7 +26,7 @@ import csv
 import json
 import sys
 
-from hil.plant_config import CLOCKS
+from hil.plant_config import CLOCKS, NodeConfig
 
 CSV_HEADER = ["t", "state", "state_seq", "latency_ms", "margin_N", "mode", "reason",
               "duplicate", "e2e", "force_fl", "force_fr", "force_rl", "force_rr",
@@ -143,7 +143,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clock", choices=CLOCKS, default="realtime",
                    help="the plant clock the log was recorded with: the matching window "
                    "(default: realtime)")
-    p.add_argument("--lockstep-wait", type=float, default=1.0, metavar="S",
-                   help="with --clock lockstep: the plant's wall-clock wait for an answer "
-                   "(default: 1.0 s, truck-hil plant's)")
+    p.add_argument("--lockstep-wait", type=float, default=NodeConfig.lockstep_wait,
+                   metavar="S", help="with --clock lockstep: the plant's wall-clock wait for "
+                   f"an answer (default: {NodeConfig.lockstep_wait:g} s, truck-hil plant's)")
     p.set_defaults(func=_audit)

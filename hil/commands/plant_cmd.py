@@ -30,7 +30,7 @@ import signal
 import sys
 
 from controller.realtime import PLANT_PRIORITY
-from hil.plant_config import CLOCKS
+from hil.plant_config import CLOCKS, NodeConfig
 
 
 def _plant(args: argparse.Namespace) -> int:
@@ -178,9 +178,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="realtime: an instant reached this many ms late re-bases the clock (one "
                         "late state, then the normal cadence; counted as clock slips) instead "
                         "of catching up in a burst (default: catch up)")
-    p.add_argument("--lockstep-wait", type=float, default=1.0,
+    p.add_argument("--lockstep-wait", type=float, default=NodeConfig.lockstep_wait,
                    help="lockstep: wall s to wait for the answer to a state before holding the "
-                        "last command (default 1)")
+                        f"last command (default {NodeConfig.lockstep_wait:g})")
     p.add_argument("--end-on-signal", action="store_true",
                    help="SIGTERM/SIGINT end the run at the next instant and print the results "
                         "(default: stop sending states, run the damper ECU to the end)")

@@ -10,9 +10,10 @@ from controller.mpc.controller import MpcController, attach_preview, make_mpc
 from controller.mpc.road_estimate import (
     SmoothedPreview,
     SmootherSettings,
-    profile_intensity,
+    intensity_of,
     random_walk_intensity,
     smooth_heights,
+    squared_differences,
 )
 from controller.mpc.road_map import LookAheadPreview
 from controller.mpc.settings import PREVIEW_SENSOR_SETTINGS
@@ -56,6 +57,11 @@ def test_the_synthesised_road_has_the_random_walks_increments():
         d = h[2:] - h[:-2]  # increments over 1 m
         ratio = np.mean(d**2) / random_walk_intensity(road_class_gd("B"))
         assert 0.85 < ratio < 1.02, ratio
+
+
+def profile_intensity(heights, ds, sigma, q_floor):
+    """Eq. R.5 over the profiles ``heights`` as SmoothedPreview evaluates it."""
+    return intensity_of([squared_differences(h) for h in heights], ds, sigma, q_floor)
 
 
 @pytest.mark.parametrize("road_class", ["A", "B", "C"])
