@@ -440,6 +440,7 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
 
 
 # -- deadline fallback on injected slow solves ------------------------------------------------
+RECOVER_WINDOW_S = 0.15  # s: the watchdog's 20 recovery cycles (0.1 s) and a margin
 def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
     slow, block = [300, 301, 450], 600
     with Canaries(rig.tmp) as canaries:
@@ -454,7 +455,7 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
     by_state = {r.state_n: r for r in aud.records if r.state_n is not None}
     input_faults = {e["seq64"] for e in daemon_mode_events(rig.tmp / "daemon.err")
                     if e.get("seq64") is not None and e["new"] != "ACTIVE"}
-    _fell_back_at_the_deadline(by_state, daemon, slow, block, input_faults)
+    _fell_back_at_the_deadline(by_state, daemon, slow, block, input_faults, canaries.machine)
     assert aud.summary["unanswered_states"] == 0
     # each of these cycles is answered at its deadline: later is a timing failure unless the
     # machine stopped inside that cycle for at least as long
@@ -466,12 +467,15 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
 
 
 def _fell_back_at_the_deadline(by_state: dict, daemon: dict, slow: list[int], block: int,
-                               input_faults: set[int]) -> None:
+                               input_faults: set[int], canary: CanaryReport | None) -> None:
     """Behaviour: every slow or blocked cycle is answered with a fallback; one the daemon
     asked its solver about (ACTIVE one cycle before) is FALLBACK_DEADLINE_MISS; the cycle
     after a slow one is driven again (ACTIVE, or a deadline fallback while the solver is still
     busy) unless the daemon itself logged an input fault in the 25 states before it (then it is
-    recovering, rightly: the watchdog's 20 good cycles), and MPC is ACTIVE again after it."""
+    recovering, rightly: the watchdog's 20 good cycles), and MPC is ACTIVE again after it.
+    At least one injected cycle must follow an ACTIVE one, and the cycle after a slow one
+    recovers only after an input fault, unless the machine stopped there (XFAIL: the daemon's
+    own timing, not its rule, decided the mode)."""
     asked = 0
     for n in slow + [block]:
         r = by_state[n]
@@ -480,14 +484,18 @@ def _fell_back_at_the_deadline(by_state: dict, daemon: dict, slow: list[int], bl
         if prev is not None and prev.mode == "ACTIVE":
             assert r.mode == "FALLBACK_DEADLINE_MISS", (n, r.mode)
             asked += 1
-    assert asked >= 1
+    if not asked:
+        _no_active_cycle_before(by_state, [n for n in slow + [block] if n - 1 not in slow],
+                                canary)
     for n in (302, 451):
         faulted = {k for k in input_faults if n - 25 <= k <= n}
         if faulted:
             assert by_state[n].mode in FALLBACK_MODES, (n, by_state[n].mode, faulted)
-        else:
-            assert by_state[n].mode in ("ACTIVE", "FALLBACK_DEADLINE_MISS"), \
-                (n, by_state[n].mode, "no input fault logged by the daemon")
+        elif by_state[n].mode not in ("ACTIVE", "FALLBACK_DEADLINE_MISS"):
+            # recovering without an input fault in the 25 states before: only if the machine
+            # stopped there (its stale states extend the watchdog's recovery)
+            with machine_judged(canary, _state_time(by_state, n - 25), _state_time(by_state, n)):
+                raise AssertionError((n, by_state[n].mode, "no input fault logged by the daemon"))
         assert any(by_state[k].mode == "ACTIVE" for k in range(n, n + 150) if k in by_state)
     # after the block, states that queued behind it arrive stale: the watchdog wants
     # recover_cycles = 20 good ones; ACTIVE again within 0.75 s
@@ -496,6 +504,27 @@ def _fell_back_at_the_deadline(by_state: dict, daemon: dict, slow: list[int], bl
     # the daemon counts them as deadline fallbacks (its `deadline_misses` counts only commands
     # put on the bus after their deadline, which these are not: they go out at it)
     assert daemon["fallbacks"].get("deadline", 0) >= asked, daemon["fallbacks"]
+
+
+def _state_time(by_state: dict, n: int) -> float:
+    """Bus time (s) state n completed, from its answer's record (nan: not answered)."""
+    r = by_state.get(n)
+    return r.t_bus - r.latency if r is not None and r.latency is not None else float("nan")
+
+
+def _no_active_cycle_before(by_state: dict, injected: list[int],
+                            canary: CanaryReport | None) -> None:
+    """No injected cycle followed an ACTIVE one: XFAIL when the machine stopped in the
+    recovery window (RECOVER_WINDOW_S) before each of ``injected``, else a failure."""
+    unexplained = [n for n in injected if canary is None or not canary.machine_stalled(
+        _state_time(by_state, n - 1) - RECOVER_WINDOW_S, _state_time(by_state, n))]
+    if not unexplained:
+        assert canary is not None
+        pytest.xfail(f"no injected cycle followed an ACTIVE one, the machine stopped before "
+                     f"each ({canary.describe()})")
+    pytest.fail(f"no injected cycle followed an ACTIVE one; before {unexplained} without a "
+                f"machine stop to explain it: "
+                f"{[(n - 1, by_state[n - 1].mode) for n in unexplained if n - 1 in by_state]}")
 
 
 # -- watchdogs: corrupted, stale, out-of-range, foreign frames, stopped stream -------------------
