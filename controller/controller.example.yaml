@@ -116,10 +116,16 @@ estimation:  # where the state comes from (docs/estimation.md)
 
 testing:  # TESTS ONLY: misbehaving solvers and run limits; never set on a vehicle
   factory: null                   # module:function(name, params, design) building the controller
-  slow_seqs: []                   # state numbers solved slowly
+  slow_seqs: []                   # state numbers solved slowly (a plan with inject_after_active)
   slow_s: 0.006                   # s of a slow solve
-  block_seqs: []                  # state numbers that block
+  block_seqs: []                  # state numbers that block (a plan with inject_after_active)
   block_s: 0.05                   # s of a blocking solve
+  # 0: slow_seqs and block_seqs are the stalled states; N > 0: they are a plan and the daemon
+  # picks the states: each run of consecutive numbers is one burst of back-to-back stalls, begun
+  # at the first state after N consecutive ACTIVE commands that is no earlier than its number
+  # (the first burst) or its distance after the previous burst's first state; each pick is
+  # logged (warning 'injection', seq64)
+  inject_after_active: 0
   hold_gil: false                 # stall inside C code holding the GIL
   nan_seqs: []                    # state numbers answered with NaN
   active_seqs: []                 # state numbers answered with an active force

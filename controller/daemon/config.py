@@ -236,10 +236,21 @@ class TestingSection:
 
     factory: str | None = _f(None, kind="str", nullable=True,
                              doc="module:function(name, params, design) building the controller")
-    slow_seqs: tuple[int, ...] = _f((), kind="intlist", doc="state numbers solved slowly")
+    slow_seqs: tuple[int, ...] = _f((), kind="intlist", doc="state numbers solved slowly "
+                                    "(a plan with inject_after_active)")
     slow_s: float = _f(0.006, kind="float", lo=0.0, hi=10.0, doc="s of a slow solve")
-    block_seqs: tuple[int, ...] = _f((), kind="intlist", doc="state numbers that block")
+    block_seqs: tuple[int, ...] = _f((), kind="intlist", doc="state numbers that block (a plan "
+                                     "with inject_after_active)")
     block_s: float = _f(0.05, kind="float", lo=0.0, hi=60.0, doc="s of a blocking solve")
+    inject_after_active: int = _f(0, kind="int", lo=0, hi=1_000_000,
+                                  doc="0: slow_seqs and block_seqs are the stalled states; N > "
+                                      "0: they are a plan and the daemon picks the states: "
+                                      "each run of consecutive numbers is one burst of "
+                                      "back-to-back stalls, begun at the first state after N "
+                                      "consecutive ACTIVE commands that is no earlier than "
+                                      "its number (the first burst) or its distance after the "
+                                      "previous burst's first state; each pick is logged "
+                                      "(warning 'injection', seq64)")
     hold_gil: bool = _f(False, kind="bool", doc="stall inside C code holding the GIL")
     nan_seqs: tuple[int, ...] = _f((), kind="intlist", doc="state numbers answered with NaN")
     active_seqs: tuple[int, ...] = _f((), kind="intlist",
@@ -398,6 +409,13 @@ def _cross_check(cfg: DaemonConfig) -> None:
                 f"{cfg.controller.name!r}" + (f", testing.{', testing.'.join(inj)}" if inj
                                               else "")
                 + (", testing.factory" if cfg.testing.factory else ""))
+    if cfg.testing.inject_after_active:
+        from controller.daemon.injection import InjectionPlan
+
+        try:
+            InjectionPlan.from_testing(cfg.testing)
+        except ValueError as exc:
+            raise ConfigError(f"{s}: {exc}") from None
     if cfg.testing.hold_gil and cfg.controller.executor == "thread":
         raise ConfigError(f"{s}: testing.hold_gil needs controller.executor process: a stall "
                           f"holding the GIL in a solver thread would stop the timing path too")

@@ -20,6 +20,7 @@ import numpy as np
 from controller.daemon import safety as S
 from controller.daemon import watchdog as W
 from controller.daemon.config import DaemonConfig
+from controller.daemon.injection import InjectionPlan, Injector
 from controller.daemon.logs import JsonLog
 from controller.daemon.metrics import Stats
 from controller.daemon.realtime_setup import RealtimeReport
@@ -110,6 +111,8 @@ class LoopBase:
         self._spin = cfg.realtime.busy_poll
         self._t_drained = -math.inf  # when the loop last finished reading the bus queue
         self._loop_stalls = frozenset(cfg.testing.loop_stall_seqs)
+        plan = InjectionPlan.from_testing(cfg.testing)  # testing.inject_after_active
+        self._injector: Injector | None = Injector(plan) if plan is not None else None
         self._stale_run = 0  # consecutive stale states (one log record per run)
         # An answer must be on the bus before its 4-bit state_seq can name a newer state
         # (dbc/sequence.py: the ECU and the audit match within ALIAS_CYCLES, the daemon answers
@@ -201,6 +204,8 @@ class LoopBase:
             st.worst_period.offer(t_sent - self._last_cmd_t, seq64, t_sent)
         self._last_cmd_t = t_sent
         st.commands[mode.name] += 1
+        if self._injector is not None:  # test only: counts the ACTIVE run before a stall
+            self._injector.commanded(seq64, mode is CommandMode.ACTIVE)
         if reason:
             st.fallbacks[reason] += 1
             self._fallback_total += 1

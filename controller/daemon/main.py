@@ -74,15 +74,18 @@ def worker_spec(cfg):
     """The solver's WorkerSpec from the daemon's DaemonConfig ``cfg``.
 
     Under realtime.sched_fifo the solver's SCHED_FIFO priority is one below the loop's
-    (controller.realtime.solver_priority), else None.
+    (controller.realtime.solver_priority), else None. With testing.inject_after_active the
+    slow and blocking states are the loop's run-time picks (controller/daemon/injection.py,
+    sent with each request), not the listed numbers.
     """
     from controller.daemon.worker import Injection, WorkerSpec
     from controller.realtime import solver_priority
 
     t = cfg.testing
-    inj = Injection(slow_seqs=t.slow_seqs, slow_s=t.slow_s, block_seqs=t.block_seqs,
-                    block_s=t.block_s, hold_gil=t.hold_gil, nan_seqs=t.nan_seqs,
-                    active_seqs=t.active_seqs)
+    planned = bool(t.inject_after_active)
+    inj = Injection(slow_seqs=() if planned else t.slow_seqs, slow_s=t.slow_s,
+                    block_seqs=() if planned else t.block_seqs, block_s=t.block_s,
+                    hold_gil=t.hold_gil, nan_seqs=t.nan_seqs, active_seqs=t.active_seqs)
     return WorkerSpec(controller=cfg.controller.name, params_path=cfg.controller.params,
                       design_params_path=cfg.controller.design_params, factory=t.factory,
                       injection=inj, cpu_affinity=cfg.realtime.worker_cpu_affinity or None,

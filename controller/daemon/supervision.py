@@ -8,7 +8,7 @@ import math
 
 from controller.daemon.decision import Outcome
 from controller.daemon.loop_base import LoopBase
-from controller.daemon.worker import ERROR, Answer, Worker, WorkerError
+from controller.daemon.worker import ERROR, NO_STALL, STALL_NAMES, Answer, Worker, WorkerError
 from plant.state import Measurement
 
 
@@ -19,12 +19,21 @@ class WorkerMixin(LoopBase):
                  ) -> tuple[int | None, float]:
         """Send one state to the solver; (request id or None if the pipe failed, send time).
         The anytime solver must stop early enough for its answer to cross the pipe and be
-        checked before send_at: deadline_margin is reserved for that as well."""
+        checked before send_at: deadline_margin is reserved for that as well. Test only: the
+        stall testing.inject_after_active picks for this state goes along, logged."""
         t_req = self.clock()
         cap = math.inf if self.cfg.testing.lockstep_plant else self.cfg.controller.time_budget
         budget = min(cap, max(send_at - t_req - self.cfg.timing.deadline_margin, 0.0))
+        stall = NO_STALL
+        inj = self._injector
+        if inj is not None:
+            stall = inj.pick(seq64)
+            if stall:
+                self.log.emit("warning", "injection", seq64=seq64, stall=STALL_NAMES[stall],
+                              burst=inj.burst, position=seq64 - inj.burst_start,
+                              after_active=inj.plan.after_active)
         try:
-            return w.request(seq64, meas, budget, t_req), t_req
+            return w.request(seq64, meas, budget, t_req, stall), t_req
         except (OSError, ValueError):
             self._worker_down = True
             return None, t_req

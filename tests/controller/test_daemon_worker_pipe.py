@@ -31,6 +31,7 @@ from controller.daemon.worker.pipe import (
     request_ids,
     skipped_record,
 )
+from controller.daemon.worker.spec import NO_STALL, STALL_BLOCK, STALL_SLOW
 from plant.state import N_STATES, Measurement
 
 
@@ -65,17 +66,17 @@ def test_a_skipped_answer_names_its_request_with_zero_forces():
     assert answer_fields(skipped_record(41, 1041)) == (41, 1041, (0.0,) * 4, 0.0, 0.0, SKIPPED)
 
 
-@pytest.mark.parametrize("rid,s64,t,speed,budget", [
-    (0, 0, 0.0, 0.0, 0.0), (12, 2**33, 1.7e9 + 0.005, 19.4, 0.0035),
-    (2**62, -5, -1.0, 40.0, math.inf)])
-def test_a_request_record_carries_the_state(rid, s64, t, speed, budget):
+@pytest.mark.parametrize("rid,s64,t,speed,budget,stall", [
+    (0, 0, 0.0, 0.0, 0.0, NO_STALL), (12, 2**33, 1.7e9 + 0.005, 19.4, 0.0035, STALL_SLOW),
+    (2**62, -5, -1.0, 40.0, math.inf, STALL_BLOCK)])
+def test_a_request_record_carries_the_state(rid, s64, t, speed, budget, stall):
     x = np.random.default_rng(rid % 97).normal(0.0, 1.0, N_STATES)
     enc = RequestEncoder()
-    n = enc.encode(rid, s64, Measurement(t=t, x=x, speed=speed), budget)
+    n = enc.encode(rid, s64, Measurement(t=t, x=x, speed=speed), budget, stall)
     data = bytes(enc.buf[:n])
     assert n == REQUEST_BYTES and request_ids(data) == (rid, s64)
-    g_rid, g_s64, g_t, g_speed, g_budget, xs = request_fields(data)
-    assert (g_rid, g_s64, g_t, g_speed, g_budget) == (rid, s64, t, speed, budget)
+    g_rid, g_s64, g_t, g_speed, g_budget, g_stall, xs = request_fields(data)
+    assert (g_rid, g_s64, g_t, g_speed, g_budget, g_stall) == (rid, s64, t, speed, budget, stall)
     assert np.array(xs).tobytes() == x.tobytes()
 
 

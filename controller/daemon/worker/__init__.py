@@ -57,7 +57,15 @@ from .solver import (
     controller_timing,
     solve_one,
 )
-from .spec import FORKSERVER_PRELOAD, Injection, WorkerSpec
+from .spec import (
+    FORKSERVER_PRELOAD,
+    NO_STALL,
+    STALL_BLOCK,
+    STALL_NAMES,
+    STALL_SLOW,
+    Injection,
+    WorkerSpec,
+)
 from .thread import SWITCH_INTERVAL, ThreadWorker
 
 # controller.executor (config.resolved_executor) -> its executor; typed, so mypy checks that
@@ -84,8 +92,9 @@ def make_worker(cfg, spec: WorkerSpec) -> Worker:
 
 __all__ = [
     "ANSWER_BYTES", "ERROR", "EXECUTORS", "FORKSERVER_PRELOAD", "K_ANS", "K_FAIL", "K_READY",
-    "K_REQ", "K_REQ_PREVIEW", "K_STOP", "OK", "PREVIEW_POINTS", "REQUEST_BYTES",
-    "REQUEST_PREVIEW_BYTES", "SKIPPED", "STATUS_NAMES", "SWITCH_INTERVAL", "WORKER_GC_EVERY",
+    "K_REQ", "K_REQ_PREVIEW", "K_STOP", "NO_STALL", "OK", "PREVIEW_POINTS", "REQUEST_BYTES",
+    "REQUEST_PREVIEW_BYTES", "SKIPPED", "STALL_BLOCK", "STALL_NAMES", "STALL_SLOW",
+    "STATUS_NAMES", "SWITCH_INTERVAL", "WORKER_GC_EVERY",
     "Answer", "InlineWorker", "Injection", "RequestDecoder", "RequestEncoder", "RequestLedger",
     "SolverWorker", "ThreadWorker", "Worker", "WorkerError", "WorkerSpec", "apply_realtime",
     "build_controller", "build_warm_controller", "busy_poll_window", "controller_timing",

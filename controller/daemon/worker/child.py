@@ -123,9 +123,9 @@ def _serve(conn: Any, spec: WorkerSpec, ctrl: Any, budget_attr: str | None) -> N
         newest = _newest(conn, fd, data)
         if newest is None:
             return
-        rid, s64, t, speed, budget, xs = request_fields(newest)
+        rid, s64, t, speed, budget, stall, xs = request_fields(newest)
         u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs,
-                                       decoder.preview(newest))
+                                       decoder.preview(newest), stall)
         conn.send_bytes(answer_record(rid, s64, u, dt, cpu, status))
         answered += 1
         if answered % WORKER_GC_EVERY == 0 and not readable(fd, 0.0):

@@ -11,6 +11,7 @@ from plant.state import Measurement
 from .pipe import Answer
 from .protocol import Clock, WorkerError
 from .solver import build_warm_controller, controller_timing, solve_one
+from .spec import NO_STALL
 from .thread import ThreadWorker, build_error
 
 
@@ -46,7 +47,8 @@ class InlineWorker(ThreadWorker):
         self._forget()
         self.ready = True
 
-    def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+    def request(self, seq64: int, meas: Measurement, budget: float, now: float,
+                stall: int = NO_STALL) -> int:
         """Solve one state at once, in the calling thread; :meth:`wait` hands the answer over.
 
         Args:
@@ -54,6 +56,7 @@ class InlineWorker(ThreadWorker):
             meas: the state, with its road preview if any.
             budget: s of solver time (an anytime controller's time budget).
             now: monotonic s of the request.
+            stall: the test stall asked for (spec.NO_STALL: none).
 
         Returns:
             The request id.
@@ -61,7 +64,7 @@ class InlineWorker(ThreadWorker):
         rid = self._new_id()
         u, dt, cpu, status = solve_one(self._ctrl, self._budget_attr, self.spec.injection,
                                        seq64, float(meas.t), float(meas.speed), budget,
-                                       meas.x, meas.preview)
+                                       meas.x, meas.preview, stall)
         self._answers.append((rid, seq64, u, dt, cpu, status))
         self._sent(rid, now)
         return rid

@@ -1,11 +1,11 @@
 """The records on the pipe between the control loop and the solver process, and reading it.
 
 One fixed-size binary record each way per cycle: a request (kind, request id, unwrapped state
-sequence number, state date, speed, time budget, state vector; with a road preview its profile
-follows) and an answer (kind, request id, sequence number, four forces, solve wall and CPU time,
-status). The solver process also sends one READY record (its controller's design timing as
-JSON) or one FAIL record (why the build failed) before any answer. The functions here pack and
-unpack them; they do no I/O except :func:`readable`.
+sequence number, state date, speed, time budget, test stall, state vector; with a road preview
+its profile follows) and an answer (kind, request id, sequence number, four forces, solve wall
+and CPU time, status). The solver process also sends one READY record (its controller's design
+timing as JSON) or one FAIL record (why the build failed) before any answer. The functions here
+pack and unpack them; they do no I/O except :func:`readable`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,9 @@ import numpy as np
 from plant.preview import RoadPreview
 from plant.state import N_STATES, Measurement
 
-_REQ = struct.Struct(f"<Bqqddd{N_STATES}d")  # kind, req_id, seq64, t, speed, budget, x
+from .spec import NO_STALL
+
+_REQ = struct.Struct(f"<BqqdddB{N_STATES}d")  # kind, req_id, seq64, t, speed, budget, stall, x
 _ANS = struct.Struct("<Bqqdddd" + "ddB")  # kind, req_id, seq64, u0..u3, solve_s, cpu_s, status
 REQUEST_BYTES, ANSWER_BYTES = _REQ.size, _ANS.size  # one record each way per cycle
 K_REQ, K_STOP, K_ANS, K_READY, K_FAIL, K_REQ_PREVIEW = 1, 2, 3, 4, 5, 6
@@ -70,7 +72,8 @@ class RequestEncoder:
         self._pad = np.zeros((2, PREVIEW_POINTS))
         self.too_long = 0
 
-    def encode(self, rid: int, seq64: int, meas: Measurement, budget: float) -> int:
+    def encode(self, rid: int, seq64: int, meas: Measurement, budget: float,
+               stall: int = NO_STALL) -> int:
         """Pack one request into ``buf``.
 
         Args:
@@ -79,6 +82,7 @@ class RequestEncoder:
             meas: the state; its preview goes along unless it has more than PREVIEW_POINTS
                 points per track.
             budget: s of solver time.
+            stall: the test stall asked for (NO_STALL, STALL_SLOW, STALL_BLOCK: spec.py).
 
         Returns:
             The record's length in ``buf``, bytes: REQUEST_PREVIEW_BYTES with a preview, else
@@ -90,7 +94,7 @@ class RequestEncoder:
             pv = None
         buf = self.buf
         _REQ.pack_into(buf, 0, K_REQ if pv is None else K_REQ_PREVIEW, rid, seq64, meas.t,
-                       meas.speed, budget, *np.asarray(meas.x, dtype=float))
+                       meas.speed, budget, stall, *np.asarray(meas.x, dtype=float))
         if pv is None:
             return _REQ.size
         h = pv.heights
@@ -133,14 +137,15 @@ class RequestDecoder:
         return RoadPreview(t=t, ds=ds, heights=h, valid=bool(valid))
 
 
-def request_fields(data: bytes) -> tuple[int, int, float, float, float, list[float]]:
+def request_fields(data: bytes) -> tuple[int, int, float, float, float, int, list[float]]:
     """The fields of a request record.
 
     Returns:
-        (request id, seq64, t s, speed m/s, budget s, state: N_STATES floats, STATE_NAMES order).
+        (request id, seq64, t s, speed m/s, budget s, stall, state: N_STATES floats,
+        STATE_NAMES order).
     """
-    _, rid, s64, t, speed, budget, *xs = _REQ.unpack_from(data)
-    return rid, s64, t, speed, budget, xs
+    _, rid, s64, t, speed, budget, stall, *xs = _REQ.unpack_from(data)
+    return rid, s64, t, speed, budget, stall, xs
 
 
 def request_ids(data: bytes) -> tuple[int, int]:

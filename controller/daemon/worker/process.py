@@ -29,7 +29,7 @@ from .pipe import (
     ready_info,
 )
 from .protocol import Clock, WorkerError
-from .spec import FORKSERVER_PRELOAD, WorkerSpec
+from .spec import FORKSERVER_PRELOAD, NO_STALL, WorkerSpec
 
 
 def _spin_until(fd: int, now: float, spin_end: float, clock: Clock) -> float:
@@ -182,7 +182,8 @@ class SolverWorker(RequestLedger):
         return self._proc is not None and not self._proc.is_alive()
 
     # -- per cycle -----------------------------------------------------------------------------
-    def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+    def request(self, seq64: int, meas: Measurement, budget: float, now: float,
+                stall: int = NO_STALL) -> int:
         """Send one state to the solver process (arguments and result as ``Worker.request``).
 
         Raises:
@@ -191,7 +192,7 @@ class SolverWorker(RequestLedger):
         assert self._conn is not None
         rid = self._new_id()
         enc = self._encoder
-        self._conn.send_bytes(enc.buf, 0, enc.encode(rid, seq64, meas, budget))
+        self._conn.send_bytes(enc.buf, 0, enc.encode(rid, seq64, meas, budget, stall))
         self._sent(rid, now)
         return rid
 

@@ -16,6 +16,7 @@ from typing import Protocol, runtime_checkable
 from plant.state import Measurement
 
 from .pipe import Answer
+from .spec import NO_STALL
 
 Clock = Callable[[], float]  # monotonic s
 
@@ -97,7 +98,8 @@ class Worker(Protocol):
             s; 0 if none is outstanding.
         """
 
-    def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+    def request(self, seq64: int, meas: Measurement, budget: float, now: float,
+                stall: int = NO_STALL) -> int:
         """Ask for the forces of one state.
 
         Args:
@@ -105,6 +107,8 @@ class Worker(Protocol):
             meas: the state, with its road preview if any.
             budget: s of solver time (an anytime controller's time budget).
             now: monotonic s the request is sent at.
+            stall: test only: the solver stalls first (spec.STALL_SLOW / STALL_BLOCK: the
+                Injection's slow_s / block_s); NO_STALL: not.
 
         Returns:
             The request id.

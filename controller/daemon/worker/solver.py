@@ -21,7 +21,7 @@ from controller import realtime
 from plant.state import N_STATES, Measurement
 
 from .pipe import ERROR, OK
-from .spec import Injection, WorkerSpec
+from .spec import NO_STALL, Injection, WorkerSpec
 
 BUDGET_ATTRS = ("time_budget_s", "time_budget")  # an anytime controller's budget (s), first found
 WARMUP_SPEED = 20.0  # m/s of the warm-up calls (a zero state: any speed the controller takes)
@@ -152,7 +152,8 @@ def injected(u: np.ndarray, inj: Injection, s64: int, xs) -> np.ndarray:
 
 
 def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float, speed: float,
-              budget: float, xs, preview=None) -> tuple[tuple[float, ...], float, float, int]:
+              budget: float, xs, preview=None, stall: int = NO_STALL
+              ) -> tuple[tuple[float, ...], float, float, int]:
     """One controller call with the test injections.
 
     Any exception becomes status ERROR with zero forces (the loop then falls back).
@@ -167,6 +168,7 @@ def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float,
         budget: s of solver time.
         xs: (22,) state, STATE_NAMES order.
         preview: the state's Measurement.preview (None: none).
+        stall: the stall the request asked for (spec.NO_STALL, STALL_SLOW, STALL_BLOCK).
 
     Returns:
         ((4,) forces N FL FR RL RR, wall s, thread CPU s, status OK or ERROR).
@@ -176,10 +178,9 @@ def solve_one(ctrl, budget_attr: str | None, inj: Injection, s64: int, t: float,
     try:
         if budget_attr is not None:
             setattr(ctrl, budget_attr, budget)
-        if s64 in inj.block_seqs:
-            _stall(inj.block_s, inj.hold_gil)
-        elif s64 in inj.slow_seqs:
-            _stall(inj.slow_s, inj.hold_gil)
+        pause = inj.stall_s(s64, stall)
+        if pause:
+            _stall(pause, inj.hold_gil)
         u = np.asarray(ctrl.command(Measurement(t=t, x=np.array(xs, dtype=float), speed=speed,
                                                 seq=s64 % 256, preview=preview)),
                        dtype=float).reshape(4)

@@ -5,13 +5,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+# A request's stall (the pipe's request record carries it): picked by the control loop at run
+# time (testing.inject_after_active, controller/daemon/injection.py), or none.
+NO_STALL, STALL_SLOW, STALL_BLOCK = 0, 1, 2
+STALL_NAMES = {STALL_SLOW: "slow", STALL_BLOCK: "block"}
+
 
 @dataclass(frozen=True)
 class Injection:
     """Test-only misbehaviour of the solver, keyed by the unwrapped state sequence number.
 
     ``slow_s``, ``block_s``: s a slow / blocking state stalls the solver before its controller
-    call.
+    call: a state of ``block_seqs`` / ``slow_seqs``, or one whose request asks for that stall.
     """
 
     slow_seqs: tuple[int, ...] = ()
@@ -26,6 +31,15 @@ class Injection:
     def any(self) -> bool:
         """Whether any state is slowed, blocked or answered NaN or active (hold_gil aside)."""
         return bool(self.slow_seqs or self.block_seqs or self.nan_seqs or self.active_seqs)
+
+    def stall_s(self, s64: int, stall: int = NO_STALL) -> float:
+        """s the solver stalls before the controller call of state ``s64`` whose request asked
+        for ``stall`` (NO_STALL, STALL_SLOW, STALL_BLOCK); 0.0: none. A block wins."""
+        if stall == STALL_BLOCK or s64 in self.block_seqs:
+            return self.block_s
+        if stall == STALL_SLOW or s64 in self.slow_seqs:
+            return self.slow_s
+        return 0.0
 
 
 @dataclass(frozen=True)

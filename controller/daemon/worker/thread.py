@@ -19,7 +19,7 @@ from .ledger import RequestLedger
 from .pipe import FAIL_BYTES, SKIPPED, Answer, RawAnswer
 from .protocol import Clock, WorkerError
 from .solver import apply_realtime, build_warm_controller, controller_timing, solve_one
-from .spec import WorkerSpec
+from .spec import NO_STALL, WorkerSpec
 
 # Interpreter switch interval while a solver thread runs: a loop thread woken at its fallback
 # time while the solver thread executes Python bytecode gets the GIL within this
@@ -136,9 +136,9 @@ class ThreadWorker(RequestLedger):
             req = self._next_request(gen)
             if req is None:
                 return
-            rid, s64, t, speed, budget, xs, preview = req
+            rid, s64, t, speed, budget, xs, preview, stall = req
             u, dt, cpu, status = solve_one(ctrl, budget_attr, inj, s64, t, speed, budget, xs,
-                                           preview)
+                                           preview, stall)
             with self._cv:
                 if gen != self._gen:
                     return  # abandoned while it hung: nobody waits for this answer
@@ -201,12 +201,13 @@ class ThreadWorker(RequestLedger):
         return self._proc is not None and not self._proc.is_alive()
 
     # -- per cycle -----------------------------------------------------------------------------
-    def request(self, seq64: int, meas: Measurement, budget: float, now: float) -> int:
+    def request(self, seq64: int, meas: Measurement, budget: float, now: float,
+                stall: int = NO_STALL) -> int:
         """Hand one state to the solver thread (as ``Worker.request``); an older one not
         started yet is answered SKIPPED."""
         rid = self._new_id()
         req = (rid, seq64, float(meas.t), float(meas.speed), budget,
-               np.array(meas.x, dtype=float), meas.preview)  # (a RoadPreview is immutable)
+               np.array(meas.x, dtype=float), meas.preview, stall)  # (RoadPreview: immutable)
         with self._cv:
             if self._req is not None:  # not started yet: answered skipped, like the process
                 old = self._req
