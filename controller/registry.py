@@ -86,12 +86,21 @@ def _mpc_preview(kind: str) -> Factory:
     return factory
 
 
-def _mpc_c(params: TruckParams, design: Any = None) -> Controller:
-    """The MPC as generated C99 (controller/codegen), built with gcc and called via ctypes."""
-    from controller.codegen.ctypes_controller import make_c_mpc
+def _mpc_c(solver: str) -> Factory:
+    """Factory for the MPC as generated C99 (controller/codegen) on ``solver`` ('ipm' or
+    'daqp'), built with gcc and called via ctypes."""
 
-    return make_c_mpc(params, design)
+    def factory(params: TruckParams, design: Any = None) -> Controller:
+        """The generated C MPC for truck ``params``; ``design`` as make_mpc."""
+        from controller.codegen.ctypes_controller import make_c_mpc
 
+        return make_c_mpc(params, design, solver)
+
+    return factory
+
+
+# The generated C MPCs (controller/codegen: gcc at first use, one ctypes call per cycle).
+C_CONTROLLERS = ("mpc-c", "mpc-daqp-c")
 
 CONTROLLERS: dict[str, Factory] = {
     "passive": _passive,
@@ -105,7 +114,8 @@ CONTROLLERS: dict[str, Factory] = {
     "mpc": _mpc("ipm"),
     "mpc-osqp": _mpc("osqp"),
     "mpc-daqp": _mpc("daqp"),
-    "mpc-c": _mpc_c,
+    "mpc-c": _mpc_c("ipm"),
+    "mpc-daqp-c": _mpc_c("daqp"),
     "mpc-oracle": _mpc_preview("oracle"),
     "mpc-preview": _mpc_preview("sensor"),
     "mpc-preview-wheelbase": _mpc_preview("wheelbase"),

@@ -37,4 +37,7 @@ if [ "${1:-}" = "--dev" ]; then
 else
     "${PIP[@]}" -e .
 fi
+# DAQP's C sources for the generated C MPC on the DAQP path (mpc-daqp-c), pinned by SHA-256,
+# into ~/.cache/truck-hil (controller/codegen/daqp_source.py; TSC_DAQP_SRC overrides).
+.venv/bin/python -c 'from controller.codegen.daqp_source import daqp_source; daqp_source()'
 echo "setup.sh: ready: $(.venv/bin/python --version), .venv/bin/truck-hil"

@@ -17,9 +17,12 @@ import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.codegen.emitter import EST_SOURCES, SOURCES
+from controller.codegen.emitter import DAQP_DIR, EST_SOURCES, SOURCES
 
 CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-fstack-usage")
+# DAQP's own sources (the DAQP path, emitter.DAQP_DIR): the Makefile's DAQP_CFLAGS.
+DAQP_CFLAGS = ("-std=c99", "-O2", "-fstack-usage", "-include", "tsc_daqp_arena.h",
+               "-Idaqp/include", "-I.")
 LIB_NAME = "libtsc.so"
 
 _FUNC_DEF = re.compile(r"^(?:static\s+)?(?:const\s+)?\w+\s+\**(\w+)\([^;]*?\)\s*\{", re.M | re.S)
@@ -131,10 +134,26 @@ def build(out_dir: str | Path) -> Path:
     cc = compiler()
     srcs = sources(out)
     objs = [src[:-2] + ".o" for src in srcs]
+    daqp = daqp_sources(out)
+    extra = ("-I" + DAQP_DIR + "/include",) if daqp else ()
     for src, obj in zip(srcs, objs, strict=True):  # -fPIC: the same objects go in the .so
-        _run([cc, *CFLAGS, "-fPIC", "-c", src, "-o", obj], out)
+        _run([cc, *CFLAGS, *extra, "-fPIC", "-c", src, "-o", obj], out)
+    for src in daqp:
+        objs.append(daqp_object(src))
+        _run([cc, *DAQP_CFLAGS, "-fPIC", "-c", src, "-o", objs[-1]], out)
     _run([cc, "-shared", *objs, "-o", LIB_NAME, "-lm"], out)
     return out / LIB_NAME
+
+
+def daqp_sources(out_dir: str | Path) -> tuple[str, ...]:
+    """DAQP's C sources in out_dir/daqp/src (the DAQP path), relative to out_dir; () without."""
+    src = Path(out_dir) / DAQP_DIR / "src"
+    return tuple(f"{DAQP_DIR}/src/{p.name}" for p in sorted(src.glob("*.c")))
+
+
+def daqp_object(src: str) -> str:
+    """The object of DAQP source ``src`` (daqp/src/api.c -> daqp_api.o), as in the Makefile."""
+    return "daqp_" + Path(src).stem + ".o"
 
 
 def cross_compile(out_dir: str | Path, cc: str, flags: tuple[str, ...] = ()) -> Path:

@@ -17,7 +17,8 @@ import numpy as np
 
 from controller.codegen.build import build
 from controller.codegen.ctypes_estimator import CEstimator, estimator_hash
-from controller.codegen.emitter import TEMPLATE_FILES, TEMPLATES, emit
+from controller.codegen.daqp_source import SDIST_SHA256
+from controller.codegen.emitter import DAQP_TEMPLATE_FILES, TEMPLATE_FILES, TEMPLATES, emit
 from controller.codegen.export import export_controller, export_estimator
 from controller.estimation.online import OnlineEstimator, make_estimator
 from controller.mpc.controller import MpcController, make_mpc
@@ -28,7 +29,8 @@ class TscStats(ctypes.Structure):
     _fields_ = [("calls", ctypes.c_uint32), ("fallbacks", ctypes.c_uint32),
                 ("iterations", ctypes.c_int32), ("switches", ctypes.c_int32),
                 ("rs_rows", ctypes.c_int32), ("status", ctypes.c_int32),
-                ("reject", ctypes.c_uint32), ("frame_error", ctypes.c_int32)]
+                ("reject", ctypes.c_uint32), ("frame_error", ctypes.c_int32),
+                ("ip_answers", ctypes.c_uint32)]
 
 
 _D = ctypes.POINTER(ctypes.c_double)
@@ -159,8 +161,9 @@ def cached_build(ctrl: MpcController, cache_dir: str | Path | None = None,
     data = export_controller(ctrl)
     est = None if estimator is None else export_estimator(estimator)
     h = hashlib.sha256(table_type.encode())
-    for name in TEMPLATE_FILES:
+    for name in (*TEMPLATE_FILES, *DAQP_TEMPLATE_FILES):
         h.update((TEMPLATES / name).read_bytes())
+    h.update(SDIST_SHA256.encode())
     for d in (data.ints, data.floats):
         h.update(repr(sorted(d.items())).encode())
     for k, a in (*data.arrays.items(), *data.int_arrays.items()):
@@ -178,14 +181,21 @@ def cached_build(ctrl: MpcController, cache_dir: str | Path | None = None,
     return lib
 
 
-def make_c_mpc(params, design=None) -> CController:
-    """Registry-style factory: the generated C of ``make_mpc``'s interior-point controller.
+C_NAMES = {"ipm": "mpc-c", "daqp": "mpc-daqp-c"}
+
+
+def make_c_mpc(params, design=None, solver: str = "ipm") -> CController:
+    """Registry-style factory: the generated C of ``make_mpc``'s controller on ``solver``.
 
     Args:
         params: the truck (plant) parameters.
         design: as make_mpc: None, a TruckParams or the options dict.
+        solver: 'ipm' (mpc-c) or 'daqp' (mpc-daqp-c: DAQP's C library in the build).
     """
-    return CController(cached_build(make_mpc(params, design, "ipm")), name="mpc-c")
+    if solver not in C_NAMES:
+        raise ValueError(f"make_c_mpc: solver must be one of {', '.join(C_NAMES)}, got "
+                         f"{solver!r}")
+    return CController(cached_build(make_mpc(params, design, solver)), name=C_NAMES[solver])
 
 
 def make_c_mpc_with_estimator(params, design=None, sensors=None, settings=None

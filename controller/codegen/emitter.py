@@ -23,7 +23,10 @@ from plant.state import N_STATES
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 TEMPLATE_FILES = ("tsc.h", "tsc.c")
 GENERATED_FILES = ("tsc_config.h", "tsc_data.h", "tsc_data.c", "Makefile")
-SOURCES = ("tsc.c", "tsc_data.c")
+SOURCES = ("tsc.c", "tsc_data.c", "tsc_daqp.c")
+# The DAQP path (export SOLVER_DAQP): its templates, and DAQP's own C library in daqp/.
+DAQP_TEMPLATE_FILES = ("tsc_daqp.h", "tsc_daqp.c", "tsc_daqp_arena.h")
+DAQP_DIR = "daqp"
 EST_TEMPLATE_FILES = ("tsc_est.h", "tsc_est.c")
 EST_SOURCES = ("tsc_est.c", "tsc_est_data.c")
 EST_GENERATED_FILES = ("tsc_est_config.h", "tsc_est_data.h", "tsc_est_data.c")
@@ -52,6 +55,31 @@ clean:
 
 .PHONY: all clean
 """
+
+# The DAQP path's additions: DAQP's sources (their own flags: no -Werror on a library we do
+# not edit; its malloc/calloc/free forced onto the arena by -include tsc_daqp_arena.h).
+MAKEFILE_DAQP = """
+DAQP_CFLAGS ?= -std=c99 -O2 -fstack-usage -include tsc_daqp_arena.h -Idaqp/include -I.
+CFLAGS += -Idaqp/include
+DAQP_OBJS = $(patsubst daqp/src/%.c,daqp_%.o,$(wildcard daqp/src/*.c))
+
+daqp_%.o: daqp/src/%.c tsc_daqp_arena.h
+\t$(CC) $(DAQP_CFLAGS) $(CFLAGS_TARGET) -c $< -o $@
+"""
+
+
+def _daqp_makefile(text: str) -> str:
+    """The Makefile ``text`` with tsc_daqp.c and DAQP's objects in both libraries."""
+    text = text.replace("CFLAGS_TARGET ?=\n", "CFLAGS_TARGET ?=\n" + MAKEFILE_DAQP)
+    text = text.replace("%.o: %.c tsc.h", "%.o: %.c tsc_daqp.h tsc.h")
+    text = text.replace("libtsc.a: tsc.o tsc_data.o", "libtsc.a: tsc.o tsc_data.o tsc_daqp.o "
+                        "$(DAQP_OBJS)")
+    text = text.replace("libtsc.so: tsc.c tsc_data.c", "libtsc.so: $(DAQP_OBJS) tsc.c tsc_data.c "
+                        "tsc_daqp.c")
+    text = text.replace("-shared tsc.c tsc_data.c", "-shared tsc.c tsc_data.c tsc_daqp.c "
+                        "$(DAQP_OBJS)")
+    return text.replace("rm -f *.o", "rm -f *.o daqp_*.o")
+
 
 # The same Makefile with the state estimator (tsc_est.c, tsc_est_data.c) in the library.
 MAKEFILE_EST = (MAKEFILE
@@ -218,17 +246,42 @@ def emit(e: ExportData, out_dir: str | Path, table_type: str = "double",
     """
     if table_type not in ("double", "float"):
         raise ValueError(f"codegen: table_type must be 'double' or 'float', got {table_type!r}")
-    out = _start(out_dir, TEMPLATE_FILES)
-    files = [out / name for name in TEMPLATE_FILES]
+    daqp = bool(e.ints.get("SOLVER_DAQP", 0))
+    templates = TEMPLATE_FILES + (DAQP_TEMPLATE_FILES if daqp else ())
+    out = _start(out_dir, templates)
+    files = [out / name for name in templates]
     stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    make = MAKEFILE if estimator is None else MAKEFILE_EST
     texts = {"tsc_config.h": _config_h(e).replace(
                  "Do not edit. */", f"Do not edit. ({stamp}) */", 1),
              "tsc_data.h": _data_h(e, table_type), "tsc_data.c": _data_c(e, table_type),
-             "Makefile": MAKEFILE if estimator is None else MAKEFILE_EST}
+             "Makefile": _daqp_makefile(make) if daqp else make}
     files += _write(out, texts)
+    if daqp:
+        files += _copy_daqp(out)
+    else:  # no stale DAQP path from an earlier emit into this directory
+        for name in DAQP_TEMPLATE_FILES:
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / DAQP_DIR, ignore_errors=True)
     if estimator is not None:
         files += emit_estimator(estimator, out)
     else:  # no stale estimator from an earlier emit into this directory in the build
         for name in (*EST_TEMPLATE_FILES, *EST_GENERATED_FILES):
             (out / name).unlink(missing_ok=True)
     return files
+
+
+def _copy_daqp(out: Path) -> list[Path]:
+    """DAQP's LICENSE, include/ and the library's sources into out/daqp/ (daqp_source)."""
+    from controller.codegen.daqp_source import DAQP_SOURCES, daqp_source
+
+    root = daqp_source()
+    dest = out / DAQP_DIR
+    shutil.rmtree(dest, ignore_errors=True)
+    (dest / "src").mkdir(parents=True)
+    shutil.copytree(root / "csrc" / "include", dest / "include")
+    shutil.copyfile(root / "LICENSE", dest / "LICENSE")
+    for name in DAQP_SOURCES:
+        shutil.copyfile(root / "csrc" / "src" / name, dest / "src" / name)
+    return [dest / "LICENSE", *sorted((dest / "include").iterdir()),
+            *(dest / "src" / name for name in DAQP_SOURCES)]

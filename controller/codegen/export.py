@@ -17,6 +17,7 @@ from controller.daemon.safety import SafetyLimits, grid_floor
 from controller.estimation.model import I_X
 from controller.estimation.online import OnlineEstimator
 from controller.mpc.controller import MpcController
+from controller.mpc.daqp_solver import DaqpSolver
 from controller.mpc.ipm import InteriorPointSolver
 from dbc import database as dbm
 from dbc.codec import Codec
@@ -52,11 +53,49 @@ def default_safety_limits(ctrl: MpcController, codec: Codec) -> SafetyLimits:
                         region_tolerance=0.5 * step + 1e-6, cycle_time=0.005)
 
 
+def _interior_point(ctrl: MpcController) -> InteriorPointSolver:
+    """The controller's interior-point solver: its own (ipm) or the DAQP path's fallback."""
+    s = ctrl.solver.fallback if isinstance(ctrl.solver, DaqpSolver) else ctrl.solver
+    if not isinstance(s, InteriorPointSolver):
+        raise ValueError(f"codegen: only the interior-point ('mpc') and DAQP ('mpc-daqp') "
+                         f"paths are generated, got solver {ctrl.solver_name!r}")
+    return s
+
+
+def _check_daqp(s: DaqpSolver) -> None:
+    if s.shift_horizon or s.settings != {"iter_limit": s.max_iter}:
+        raise ValueError("codegen: the C DAQP path keeps the working set unshifted and DAQP's "
+                         f"default settings; got shift_horizon={s.shift_horizon}, settings "
+                         f"{s.settings}")
+    if s.rs_slots != s.formulation.settings.rs_rows_max:
+        raise ValueError(f"codegen: DAQP rattle slots {s.rs_slots} != rs_rows_max "
+                         f"{s.formulation.settings.rs_rows_max}")
+
+
+def daqp_arena_doubles(n: int, m_rows: tuple[int, ...], ms: int = 4) -> int:
+    """Doubles of the arena DAQP's set-up of one workspace per entry of ``m_rows`` needs.
+
+    DAQP 0.11 allocates per workspace (api.c: allocate_daqp_workspace, allocate_daqp_ldp):
+    L (n+1)(n+2)/2, Rinv n(n+1)/2, M n (m - ms), eight vectors of n + 1, six of m, and its
+    settings; each block is rounded up to whole doubles. A quarter and 512 doubles are added
+    (the test checks what the set-up really takes against this).
+
+    Args:
+        n: QP variables; m_rows: each workspace's rows m (simple bounds included); ms: bounds.
+    """
+    total = 0
+    for m in m_rows:
+        base = (n + 1) * (n + 2) // 2 + n * (n + 1) // 2 + n * (m - ms) + 8 * (n + 1) \
+            + 6 * m + 64
+        total += base + base // 4 + 512
+    return total
+
+
 def _check_structure(ctrl: MpcController) -> None:
     f = ctrl.formulation
-    if ctrl.solver_name != "ipm":
-        raise ValueError(f"codegen: only the interior-point MPC ('mpc') is generated, "
-                         f"got solver {ctrl.solver_name!r}")
+    _interior_point(ctrl)
+    if isinstance(ctrl.solver, DaqpSolver):
+        _check_daqp(ctrl.solver)
     if (DEFL, DEFL_RATE) != (slice(0, 4), slice(11, 15)):
         raise ValueError("codegen: plant.state DEFL/DEFL_RATE moved; templates assume 0:4, 11:15")
     r = f.rows_per_group
@@ -67,7 +106,7 @@ def _check_structure(ctrl: MpcController) -> None:
         raise ValueError(f"codegen: unexpected passivity row layout {f.A_plus.shape}")
     if f.n_internal < 0 or f.nx != N_STATES + f.n_internal:
         raise ValueError(f"codegen: nx = {f.nx} is not 22 + internal states")
-    s = ctrl.solver
+    s = _interior_point(ctrl)
     if getattr(s, "mu_decrease", 1.0) != 1.0 or getattr(s, "tol", 0.0) != 0.0:
         raise ValueError("codegen: the C solver has a fixed mu and a fixed iteration count "
                          "(mu_decrease = 1, tol = 0)")
@@ -91,9 +130,7 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
     codec = codec or Codec()
     limits = limits or default_safety_limits(ctrl, codec)
     f, st = ctrl.formulation, ctrl.formulation.settings
-    solver = ctrl.solver
-    if not isinstance(solver, InteriorPointSolver):
-        raise ValueError("codegen: only the interior-point solver is generated")
+    solver = _interior_point(ctrl)
     e = ExportData()
     nz = f.n_internal
     e.ints.update(NX=f.nx, NZ=nz, NU=f.n_u, NH=st.nu, NY4=4 * st.ny, NPASS=f.A_plus.shape[0],
@@ -124,9 +161,26 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
     a["inner_a"], a["inner_b"] = f.inner.a, f.inner.b
     a["b_pass_n"] = np.broadcast_to(f.b_pass_n, (N_DAMPERS,)).astype(float)
     a["b_pass"] = np.broadcast_to(ctrl.b_pass, (N_DAMPERS,)).astype(float)
+    e.ints["SOLVER_DAQP"] = int(isinstance(ctrl.solver, DaqpSolver))
+    if isinstance(ctrl.solver, DaqpSolver):
+        _export_daqp(e, ctrl.solver)
     _export_dbc(e, codec)
     e.notes.update(controller=ctrl.name, settings=repr(st))
     return e
+
+
+def _export_daqp(e: ExportData, s: DaqpSolver) -> None:
+    """The DAQP path's budget and switching constants, its group-velocity map and arena."""
+    f = s.formulation
+    n_pass = f.A_plus.shape[0]
+    if f.Mgx.shape != (f.n_groups, f.nx) or f.MgU.shape != (f.n_groups, f.n_u):
+        raise ValueError(f"codegen: group velocity map {f.Mgx.shape}, {f.MgU.shape}, expected "
+                         f"({f.n_groups}, {f.nx}), ({f.n_groups}, {f.n_u}) (no preview in C)")
+    need = daqp_arena_doubles(f.n_u, (4 + n_pass, 4 + n_pass + s.rs_slots))
+    e.ints.update(DAQP_MAX_ITER=s.max_iter, DAQP_MAX_ITER_CYCLE=s.max_iter_cycle,
+                  DAQP_MIN_RESOLVE_ITER=s.min_resolve_iter, DAQP_MAX_RESOLVES=s.max_resolves,
+                  DAQP_WARM=int(s.warm), DAQP_ARENA_NEED=need, DAQP_ARENA_DOUBLES=need)
+    e.arrays["Mgx"], e.arrays["MgU"] = f.Mgx, f.MgU  # formulation.group_velocity
 
 
 def _export_dbc(e: ExportData, codec: Codec) -> None:

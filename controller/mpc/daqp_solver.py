@@ -58,6 +58,10 @@ _OPTIMAL = (1, 2)  # EXIT_OPTIMAL, EXIT_SOFT_OPTIMAL
 _ITERLIMIT = -4  # EXIT_ITERLIMIT
 _ACTIVE_UPPER, _ACTIVE_LOWER = 1, 3  # DAQP sense bits: ACTIVE (1) | LOWER (2)
 _FEAS_TOL = 1e-5  # accepted primal violation of an answer (DAQP's primal_tol is 1e-6)
+# A re-solved pattern replaces the answer only if its objective is lower by more than this
+# (relative): two patterns whose switched rows are inactive give the same U, and rounding alone
+# must not decide which one is reported (the generated C makes the same choice).
+_TIE_TOL = 1e-9
 
 
 @dataclass
@@ -308,7 +312,7 @@ class DaqpSolver:
                 cause = "budget" if flag == _ITERLIMIT else "failed"
                 break
             found = ws.working_set(qp, x, lam)
-            if best is None or fval < best[0]:
+            if best is None or fval < best[0] - _TIE_TOL * max(1.0, abs(best[0])):
                 best = (fval, p, found)
             p_new = np.where(self.group_velocity(qp, x) >= 0, 1.0, -1.0)
             if any(np.array_equal(p_new, q) for q in tried):

@@ -36,7 +36,7 @@ import numpy as np
 from controller.mpc.controller import MpcController
 from controller.mpc.osqp_solver import OsqpSolver
 from controller.mpc.reference import ReferenceFormulation, reference_controller
-from controller.registry import make_controller
+from controller.registry import C_CONTROLLERS, make_controller
 from hil.stats import unit_stats
 from plant.params import TruckParams, load_params
 from plant.state import Measurement
@@ -246,7 +246,7 @@ def run(args: argparse.Namespace) -> dict:
         try:
             inner = _make(name, params)
         except (OSError, RuntimeError, subprocess.CalledProcessError) as err:
-            if name != "mpc-c":
+            if name not in C_CONTROLLERS:
                 raise
             skipped[name] = f"{type(err).__name__}: {err}"  # no C compiler / build failed
             continue

@@ -115,9 +115,9 @@ def build_controller(run: RunSpec, params: Any, design: Any = None,
     design: the design model's TruckParams (default: the run's design_params file, else the
     loaded truck, the controllers' own default). make: controller.registry.make_controller.
     """
-    if make is None:
-        from controller.registry import make_controller
+    from controller.registry import C_CONTROLLERS, make_controller
 
+    if make is None:
         make = make_controller
     c = run.controller
     if design is None:
@@ -132,7 +132,7 @@ def build_controller(run: RunSpec, params: Any, design: Any = None,
             w: dict[str, Any] = {k: tuple(float(x) for x in v) if isinstance(v, list)
                                  else float(v) for k, v in c.weights.items()}
             spec["settings"] = replace(base, weights=replace(base.weights, **w))
-    if c.name == "mpc-c":
+    if c.name in C_CONTROLLERS:
         with _build_lock():
             return make(c.name, params, spec)
     return make(c.name, params, spec)

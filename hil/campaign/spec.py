@@ -38,8 +38,8 @@ from typing import Any
 from plant.params.yaml_file import read_yaml
 
 PASSIVE = "passive"
-MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c", "mpc-daqp", "mpc-oracle", "mpc-preview",
-              "mpc-preview-wheelbase")
+MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c", "mpc-daqp", "mpc-daqp-c", "mpc-oracle",
+              "mpc-preview", "mpc-preview-wheelbase")
 # The preset an MPC's weight overrides start from when the spec names none (the factory's own).
 MPC_DEFAULT_PRESET = {"mpc-oracle": "preview", "mpc-preview": "preview-sensor",
                       "mpc-preview-wheelbase": "preview"}
@@ -59,6 +59,7 @@ CONTROLLER_OPTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     "mpc": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-osqp": {"preset": (str,), "time_budget_s": _NUM},
     "mpc-c": {"preset": (str,), "time_budget_s": _NUM},
+    "mpc-daqp-c": {"preset": (str,)},
     **{name: {"preset": (str,), "time_budget_s": _NUM}
        for name in ("mpc-daqp", "mpc-oracle", "mpc-preview-wheelbase")},
     "mpc-preview": {"preset": (str,), "time_budget_s": _NUM, "road_estimate": (str,)},

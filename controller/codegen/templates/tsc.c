@@ -600,6 +600,9 @@ void tsc_init(tsc_ctx *ctx)
 {
     memset(ctx, 0, sizeof(*ctx));
     ctx->last_state_counter = -1;
+#if TSC_SOLVER_DAQP
+    (void)tsc_daqp_setup(&ctx->daqp); /* not ready: the interior point answers every cycle */
+#endif
 }
 
 uint32_t tsc_ctx_size(void) { return (uint32_t)sizeof(tsc_ctx); }
@@ -653,7 +656,24 @@ int tsc_solve(tsc_ctx *ctx, const double x[TSC_NX_MEAS], double u_out[4])
         u0_box(&w->x0[11], v, box_lo, box_hi);
         passive_emulation(w, box_lo, box_hi);
         n_rows = build_rows(w, box_lo, box_hi, &n_rs);
+#if TSC_SOLVER_DAQP
+        if (tsc_daqp_solve(&ctx->daqp, w, box_lo, box_hi, n_rs, w->U, &ctx->stats.iterations,
+                           &ctx->stats.switches)) {
+            status = TSC_STATUS_OK;
+        } else { /* DaqpSolver._fallback: the interior point from the passive emulation */
+            int32_t ip_iters = 0;
+            ctx->stats.ip_answers += 1;
+            status = ipm_solve(w, n_rows, &ip_iters, &ctx->stats.switches);
+            ctx->stats.iterations += ip_iters;
+            if (status == TSC_STATUS_OK) {
+                for (i = 0; i < 4; ++i) {
+                    w->U[i] = dclip(w->U[i], box_lo[i], box_hi[i]);
+                }
+            }
+        }
+#else
         status = ipm_solve(w, n_rows, &ctx->stats.iterations, &ctx->stats.switches);
+#endif
         ctx->stats.rs_rows = n_rs;
         ctx->stats.status = status;
         if (status == TSC_STATUS_OK) { /* SolveResult.success: every U finite */
