@@ -20,7 +20,6 @@ fallback; the first second after start is warm-up and is not measured.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -41,6 +40,20 @@ from hil.audit import audit_log, audit_messages, clock_window, force_tolerance
 from hil.soak import rig_env, wait_for_frame
 from hil.stall_canary import Canaries, CanaryReport, StallCanary
 from tests.conftest import require_vcan
+from tests.hil.vcan_judging import (
+    FALLBACK_MODES,
+    check_picks,
+    input_fault_states,
+    judge_late_events,
+    judge_plan_made,
+    judge_stalls,
+    judge_unasked,
+    machine_judged,
+    picked_bursts,
+    stall_testing,
+    state_time,
+    wait_for_bursts,
+)
 
 pytestmark = pytest.mark.vcan
 
@@ -63,7 +76,6 @@ MAX_STATE_AGE = 0.045  # s: the daemon answers states up to this old (9 cycles <
 PLANT_CAP_S = 60.0  # s: longest run of a plant the test stops itself (Rig.until_stopped)
 AFTER_EVENT_S = 3.0  # s of run after a test's event (restart ready, SIGCONT, last fault)
 TOL_N = force_tolerance()
-FALLBACK_MODES = {m.name for m in CommandMode if m.is_fallback}
 # lockstep: the plant sends no new state before the answer, so no answer can alias: states are
 # answered however late the daemon picks them up (UML), and the daemon waits for its solver
 # (testing.lockstep_plant: no wall-clock deadline, no budget), as hil.commands.demo does. The
@@ -209,53 +221,8 @@ class Rig:
 # (CanaryReport.machine_stalled). Behaviour checks (passivity, matching, watchdogs, latch,
 # fail-safe, recovery) are strict with no such exception, and their windows are timed from the
 # events the test saw (the daemon ready, SIGCONT, the proxy's last fault), not from the plant's
-# start.
+# start. The judging helpers: tests/hil/vcan_judging.py.
 UML = os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml"
-
-
-@contextlib.contextmanager
-def machine_judged(canary: CanaryReport | None, t0: float, t1: float):
-    """Aggregate timing assertions inside are strict, except when the canary saw the machine
-    stop within the measured window [t0, t1] (wall s, the bus log's clock)."""
-    try:
-        yield
-    except (AssertionError, KeyError) as exc:  # KeyError: a state with no answer at all
-        if canary is not None and canary.machine_stalled(t0, t1):
-            pytest.xfail(f"the machine stopped during the run ({canary.describe()}): {exc}")
-        raise
-
-
-def judge_late_events(canary: CanaryReport | None, late: list[tuple[float, float, float]],
-                      what: str) -> None:
-    """Fail for late events ``(t0, t1, excess s)`` (wall s of the event's window, and how much
-    later than its bound it was) unless the canary explains every one of them (XFAIL)."""
-    if not late:
-        return
-    worst = max(e for _, _, e in late)
-    unexplained = [ev for ev in late if canary is None or not canary.explains(*ev)]
-    if not unexplained:
-        assert canary is not None
-        pytest.xfail(f"{len(late)} {what}, each inside a machine stop at least as long as its "
-                     f"excess (worst {worst * 1e3:.2f} ms; {canary.describe()})")
-    t0, t1, e = unexplained[0]
-    seen = canary.stopped_s(t0, t1) * 1e3 if canary is not None else float("nan")
-    pytest.fail(f"{len(unexplained)} of {len(late)} {what} without a machine stop to explain "
-                f"them (worst excess {worst * 1e3:.2f} ms; first at {t0:.3f}: "
-                f"{e * 1e3:.2f} ms late, canary stopped {seen:.2f} ms in its window)")
-
-
-def daemon_mode_events(err_file: Path) -> list[dict]:
-    """The daemon's logged watchdog mode changes (JSON lines on its stderr): each with old,
-    new, kinds and the state (seq64) that caused it, where one did."""
-    out = []
-    for line in err_file.read_text(errors="replace").splitlines():
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        if isinstance(rec, dict) and rec.get("event") == "mode":
-            out.append(rec)
-    return out
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
@@ -440,91 +407,51 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
 
 
 # -- deadline fallback on injected slow solves ------------------------------------------------
-RECOVER_WINDOW_S = 0.15  # s: the watchdog's 20 recovery cycles (0.1 s) and a margin
+# The daemon picks the stalled states itself (testing.inject_after_active; the judgement and
+# the XFAILs the machine can still cause: tests/hil/vcan_judging.py): each burst begins at the
+# first state after AFTER_ACTIVE consecutive ACTIVE commands, no earlier than its listed state
+# (then its listed distance after the previous burst), and the daemon logs each state it
+# stalled. On a quiet machine those are the listed states; on one that stops for 100-170 ms a
+# burst waits for the daemon to be ACTIVE again instead of meeting it in a fallback (before, 2
+# of 3 CI runs judged nothing). The plant runs until the daemon began the last burst, then
+# AFTER_PLAN_S.
+STALL_PLAN = ((250, ("slow", "slow")), (350, ("slow",)), (450, ("block",)))
+AFTER_ACTIVE = 40  # ACTIVE commands (0.2 s) before each burst: twice the watchdog's recovery
+PLAN_WAIT_S = 30.0  # s the test waits for the daemon to begin every burst
+AFTER_PLAN_S = 1.5  # s of run after that: the recovery checks' 150 states and a margin
+QUIET_S = (AFTER_ACTIVE + 25) * 0.005  # s without a stop the daemon needs to begin a burst
+
+
 def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
-    slow, block = [300, 301, 450], 600
+    err = rig.tmp / "daemon.err"
     with Canaries(rig.tmp) as canaries:
-        rig.start_daemon("skyhook", config={"testing": {"slow_seqs": slow, "slow_s": 0.008,
-                                                        "block_seqs": [block],
-                                                        "block_s": 0.05}})
+        rig.start_daemon("skyhook", config={"testing": stall_testing(
+            STALL_PLAN, AFTER_ACTIVE, slow_s=0.008, block_s=0.05)})
         rig.start_recorder()
-        plant = rig.plant(duration=3.5, settle=0.5)
+        p = rig.until_stopped()
+        rig.wait_first_state(p)
+        wait_for_bursts(err, len(STALL_PLAN), PLAN_WAIT_S, p, rig.daemon)
+        time.sleep(AFTER_PLAN_S)
+        plant = rig.stop_plant(p)
         aud, daemon = finish(rig)
     assert_passive_and_matched(aud, plant)
     applied_never_active(plant)
-    by_state = {r.state_n: r for r in aud.records if r.state_n is not None}
-    input_faults = {e["seq64"] for e in daemon_mode_events(rig.tmp / "daemon.err")
-                    if e.get("seq64") is not None and e["new"] != "ACTIVE"}
-    _fell_back_at_the_deadline(by_state, daemon, slow, block, input_faults, canaries.machine)
     assert aud.summary["unanswered_states"] == 0
-    # each of these cycles is answered at its deadline: later is a timing failure unless the
+    by_state = {r.state_n: r for r in aud.records if r.state_n is not None}
+    bursts = check_picks(picked_bursts(err), STALL_PLAN)
+    judge_stalls(by_state, bursts, STALL_PLAN, input_fault_states(err), canaries.machine)
+    # the daemon counts each burst's first state as a deadline fallback (its `deadline_misses`
+    # counts only commands put on the bus after their deadline, which these are not)
+    assert daemon["fallbacks"].get("deadline", 0) >= len(bursts), daemon["fallbacks"]
+    # each stalled cycle is answered at its deadline: later is a timing failure unless the
     # machine stopped inside that cycle for at least as long
     bound = DEADLINE + UML_TOL
-    late = [(by_state[n].t_bus - by_state[n].latency, by_state[n].t_bus,
-             by_state[n].latency - bound) for n in slow + [block]
-            if by_state[n].latency > bound]
-    judge_late_events(canaries.daemon, late, "slow/blocked cycle(s) answered after the deadline")
-
-
-def _fell_back_at_the_deadline(by_state: dict, daemon: dict, slow: list[int], block: int,
-                               input_faults: set[int], canary: CanaryReport | None) -> None:
-    """Behaviour: every slow or blocked cycle is answered with a fallback; one the daemon
-    asked its solver about (ACTIVE one cycle before) is FALLBACK_DEADLINE_MISS; the cycle
-    after a slow one is driven again (ACTIVE, or a deadline fallback while the solver is still
-    busy) unless the daemon itself logged an input fault in the 25 states before it (then it is
-    recovering, rightly: the watchdog's 20 good cycles), and MPC is ACTIVE again after it.
-    At least one injected cycle must follow an ACTIVE one, and the cycle after a slow one
-    recovers only after an input fault, unless the machine stopped there (XFAIL: the daemon's
-    own timing, not its rule, decided the mode)."""
-    asked = 0
-    for n in slow + [block]:
-        r = by_state[n]
-        assert r.mode in FALLBACK_MODES, (n, r.mode)
-        prev = by_state.get(n - 1)
-        if prev is not None and prev.mode == "ACTIVE":
-            assert r.mode == "FALLBACK_DEADLINE_MISS", (n, r.mode)
-            asked += 1
-    if not asked:
-        _no_active_cycle_before(by_state, [n for n in slow + [block] if n - 1 not in slow],
-                                canary)
-    for n in (302, 451):
-        faulted = {k for k in input_faults if n - 25 <= k <= n}
-        if faulted:
-            assert by_state[n].mode in FALLBACK_MODES, (n, by_state[n].mode, faulted)
-        elif by_state[n].mode not in ("ACTIVE", "FALLBACK_DEADLINE_MISS"):
-            # recovering without an input fault in the 25 states before: only if the machine
-            # stopped there (its stale states extend the watchdog's recovery)
-            with machine_judged(canary, _state_time(by_state, n - 25), _state_time(by_state, n)):
-                raise AssertionError((n, by_state[n].mode, "no input fault logged by the daemon"))
-        assert any(by_state[k].mode == "ACTIVE" for k in range(n, n + 150) if k in by_state)
-    # after the block, states that queued behind it arrive stale: the watchdog wants
-    # recover_cycles = 20 good ones; ACTIVE again within 0.75 s
-    assert any(by_state[n].mode == "ACTIVE" for n in range(block + 1, block + 150)), \
-        [by_state[n].mode for n in range(block + 1, block + 150) if n in by_state]
-    # the daemon counts them as deadline fallbacks (its `deadline_misses` counts only commands
-    # put on the bus after their deadline, which these are not: they go out at it)
-    assert daemon["fallbacks"].get("deadline", 0) >= asked, daemon["fallbacks"]
-
-
-def _state_time(by_state: dict, n: int) -> float:
-    """Bus time (s) state n completed, from its answer's record (nan: not answered)."""
-    r = by_state.get(n)
-    return r.t_bus - r.latency if r is not None and r.latency is not None else float("nan")
-
-
-def _no_active_cycle_before(by_state: dict, injected: list[int],
-                            canary: CanaryReport | None) -> None:
-    """No injected cycle followed an ACTIVE one: XFAIL when the machine stopped in the
-    recovery window (RECOVER_WINDOW_S) before each of ``injected``, else a failure."""
-    unexplained = [n for n in injected if canary is None or not canary.machine_stalled(
-        _state_time(by_state, n - 1) - RECOVER_WINDOW_S, _state_time(by_state, n))]
-    if not unexplained:
-        assert canary is not None
-        pytest.xfail(f"no injected cycle followed an ACTIVE one, the machine stopped before "
-                     f"each ({canary.describe()})")
-    pytest.fail(f"no injected cycle followed an ACTIVE one; before {unexplained} without a "
-                f"machine stop to explain it: "
-                f"{[(n - 1, by_state[n - 1].mode) for n in unexplained if n - 1 in by_state]}")
+    late = [(state_time(by_state, n), by_state[n].t_bus, by_state[n].latency - bound)
+            for states in bursts for n in states if by_state[n].latency > bound]
+    judge_late_events(canaries.daemon, late, "stalled cycle(s) answered after the deadline")
+    judge_unasked(bursts, STALL_PLAN, by_state, canaries.machine)
+    judge_plan_made(bursts, STALL_PLAN, by_state, canaries.machine, aud.state_times[0],
+                    aud.state_times[-1], QUIET_S)
 
 
 # -- watchdogs: corrupted, stale, out-of-range, foreign frames, stopped stream -------------------

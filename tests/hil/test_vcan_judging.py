@@ -1,0 +1,109 @@
+"""tests/hil/vcan_judging.py on the host: how the slow/blocking vcan test reads the daemon's
+stall picks and what it leaves to the machine (XFAIL) and what it fails, on made-up records
+and canary reports (no rig, no timing)."""
+
+from __future__ import annotations
+
+import pytest
+
+from controller.daemon.injection import InjectionPlan
+from hil.audit.records import Record
+from hil.stall_canary import CanaryReport
+from tests.hil.test_hil_vcan import STALL_PLAN
+from tests.hil.vcan_judging import (
+    _asked_after_active,
+    check_picks,
+    judge_plan_made,
+    judge_stalls,
+    stall_testing,
+)
+
+XFAIL, FAIL = pytest.xfail.Exception, pytest.fail.Exception
+TS = 0.005
+
+
+def states(modes: dict[int, str], n: int = 800) -> dict[int, Record]:
+    """Answer records of states 0..n-1, state k completed at k * TS and answered 1 ms later:
+    ACTIVE unless ``modes`` says otherwise."""
+    return {k: Record(t_bus=k * TS + 0.001, mode=modes.get(k, "ACTIVE"), latency=0.001)
+            for k in range(n)}
+
+
+def canary(late: list[tuple[float, float]]) -> CanaryReport:
+    """A stall canary report with these late wake-ups (wall s, ms)."""
+    ms = [m for _, m in late]
+    return CanaryReport(True, 0.0, 10.0, 10000, max(ms, default=0.0), sum(ms), late)
+
+
+def pick(seq64: int, burst: int, position: int, stall: str) -> dict:
+    return {"event": "injection", "seq64": seq64, "burst": burst, "position": position,
+            "stall": stall}
+
+
+QUIET = [[pick(250, 0, 0, "slow"), pick(251, 0, 1, "slow")], [pick(350, 1, 0, "slow")],
+         [pick(450, 2, 0, "block")]]
+
+
+def test_the_test_s_plan_is_the_daemon_s_plan():
+    t = stall_testing(STALL_PLAN, 40, slow_s=0.008)
+    assert t == {"slow_seqs": [250, 251, 350], "block_seqs": [450], "inject_after_active": 40,
+                 "slow_s": 0.008}
+    plan = InjectionPlan.from_seqs(40, tuple(t["slow_seqs"]), tuple(t["block_seqs"]))
+    firsts = [b.offset for b in plan.bursts]
+    assert firsts == [250, 100, 100] and len(plan.bursts) == len(STALL_PLAN)
+
+
+def test_picks_are_checked_against_the_daemon_s_rule():
+    assert check_picks(QUIET, STALL_PLAN) == [[250, 251], [350], [450]]
+    moved = [[pick(270, 0, 0, "slow"), pick(271, 0, 1, "slow")], [pick(370, 1, 0, "slow")]]
+    assert check_picks(moved, STALL_PLAN) == [[270, 271], [370]]
+    with pytest.raises(AssertionError):  # the second burst before its distance after the first
+        check_picks([moved[0], [pick(369, 1, 0, "slow")]], STALL_PLAN)
+    with pytest.raises(AssertionError):  # the wrong stall
+        check_picks([[pick(250, 0, 0, "block")]], STALL_PLAN)
+
+
+def test_stalled_states_judged_by_the_rules():
+    modes = {250: "FALLBACK_DEADLINE_MISS", 251: "FALLBACK_DEADLINE_MISS",
+             252: "FALLBACK_DEADLINE_MISS", 350: "FALLBACK_DEADLINE_MISS",
+             450: "FALLBACK_DEADLINE_MISS", **{k: "FALLBACK_RECOVERING" for k in range(451, 480)}}
+    bursts = [[250, 251], [350], [450]]
+    judge_stalls(states(modes), bursts, STALL_PLAN, set(), canary([]))
+    with pytest.raises(AssertionError):  # a stalled state answered ACTIVE
+        judge_stalls(states({**modes, 350: "ACTIVE"}), bursts, STALL_PLAN, set(), canary([]))
+    # recovering after a slow burst without an input fault: only the machine's with a stop
+    rec = {**modes, 351: "FALLBACK_RECOVERING"}
+    with pytest.raises(AssertionError):
+        judge_stalls(states(rec), bursts, STALL_PLAN, set(), canary([]))
+    with pytest.raises(XFAIL):
+        judge_stalls(states(rec), bursts, STALL_PLAN, set(), canary([(1.72, 40.0)]))
+    judge_stalls(states(rec), bursts, STALL_PLAN, {351}, canary([]))  # its input fault logged
+
+
+def test_a_burst_s_first_state_after_active_is_a_deadline_fallback_unless_it_came_late():
+    by = states({300: "FALLBACK_DEADLINE_MISS", 400: "FALLBACK_RECOVERING",
+                 499: "FALLBACK_DEADLINE_MISS", 500: "FALLBACK_DEADLINE_MISS"})
+    _asked_after_active(by, 300, set(), None)
+    with pytest.raises(AssertionError):  # the daemon began a burst after a fallback
+        _asked_after_active(by, 500, set(), None)
+    stop = canary([(399.5 * TS, 30.0)])
+    with pytest.raises(XFAIL):  # late after a machine stop: the watchdog's input fault
+        _asked_after_active(by, 400, {400}, stop)
+    with pytest.raises(FAIL):  # no input fault logged for it
+        _asked_after_active(by, 400, set(), stop)
+    with pytest.raises(FAIL):  # no machine stop before it
+        _asked_after_active(by, 400, {400}, canary([]))
+
+
+def test_a_plan_not_made_is_the_machine_s_only_if_it_never_left_the_daemon_quiet():
+    by = states({})
+    made = [[250, 251]]
+    judge_plan_made([[250, 251], [350], [450]], STALL_PLAN, by, None, 0.0, 4.0, 0.3)
+    stops_every_200ms = canary([(1.25 + 0.2 * k, 5.0) for k in range(14)])
+    with pytest.raises(XFAIL):
+        judge_plan_made(made, STALL_PLAN, by, stops_every_200ms, 0.0, 3.99, 0.3)
+    with pytest.raises(FAIL):  # one quiet stretch long enough was left
+        judge_plan_made(made, STALL_PLAN, by, canary([(1.3, 5.0), (2.0, 5.0)]), 0.0, 3.99, 0.3)
+    with pytest.raises(FAIL):  # stops too short to break an ACTIVE run
+        judge_plan_made(made, STALL_PLAN, by, canary([(1.25 + 0.2 * k, 1.0) for k in range(14)]),
+                        0.0, 3.99, 0.3)
