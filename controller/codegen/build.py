@@ -71,6 +71,11 @@ class MemoryReport:
     estimator: bool = False  # the library has the state estimator (tsc_est.c)
     est_ctx_size: int = 0
     est_rodata: int = 0
+    # DAQP path: bytes its set-up took of the arena in tsc_ctx, and the largest stack frame of a
+    # DAQP function (its call graph has recursion on branch-and-bound paths this QP never takes,
+    # so the deepest DAQP path is not bounded statically; worst_stack covers our code only).
+    daqp_arena_bytes: int = 0
+    daqp_largest_frame: int = 0
 
     def as_dict(self) -> dict:
         """The report as a JSON-ready dict (estimator entries only with the estimator)."""
@@ -79,6 +84,9 @@ class MemoryReport:
              "ctx_size": self.ctx_size, "const_tables_rodata": self.rodata}
         if self.estimator:
             d.update(est_ctx_size=self.est_ctx_size, est_const_tables_rodata=self.est_rodata)
+        if self.daqp_largest_frame:
+            d.update(daqp_arena_bytes=self.daqp_arena_bytes,
+                     daqp_largest_frame=self.daqp_largest_frame)
         return d
 
     def format(self) -> str:
@@ -91,6 +99,10 @@ class MemoryReport:
         lines.append(f"  const tables (.rodata of tsc_data.o): {self.rodata}")
         lines.append(f"  sizeof(tsc_ctx) (one controller instance, all working memory): "
                      f"{self.ctx_size}")
+        if self.daqp_largest_frame:
+            lines.append(f"  DAQP arena in tsc_ctx taken by its set-up: {self.daqp_arena_bytes}"
+                         f"; largest DAQP stack frame: {self.daqp_largest_frame} (DAQP's own "
+                         f"paths are not in the worst-case figures above)")
         if self.estimator:
             lines.append(f"  estimator const tables (.rodata of tsc_est_data.o): "
                          f"{self.est_rodata}")
@@ -173,11 +185,19 @@ def cross_compile(out_dir: str | Path, cc: str, flags: tuple[str, ...] = ()) -> 
     tgt = out / "target"
     tgt.mkdir(exist_ok=True)
     for name in ("tsc.c", "tsc.h", "tsc_config.h", "tsc_data.c", "tsc_data.h", "tsc_est.c",
-                 "tsc_est.h", "tsc_est_config.h", "tsc_est_data.c", "tsc_est_data.h"):
+                 "tsc_est.h", "tsc_est_config.h", "tsc_est_data.c", "tsc_est_data.h",
+                 "tsc_daqp.c", "tsc_daqp.h", "tsc_daqp_arena.h"):
         if (out / name).exists():
             shutil.copyfile(out / name, tgt / name)
+    daqp = daqp_sources(out)
+    if daqp:
+        shutil.rmtree(tgt / DAQP_DIR, ignore_errors=True)
+        shutil.copytree(out / DAQP_DIR, tgt / DAQP_DIR)
+    extra = ("-I" + DAQP_DIR + "/include",) if daqp else ()
     for src in sources(tgt):
-        _run([cc, *CFLAGS, *flags, "-c", src, "-o", src[:-2] + ".o"], tgt)
+        _run([cc, *CFLAGS, *extra, *flags, "-c", src, "-o", src[:-2] + ".o"], tgt)
+    for src in daqp:
+        _run([cc, *DAQP_CFLAGS, *flags, "-c", src, "-o", daqp_object(src)], tgt)
     return tgt
 
 
@@ -237,12 +257,20 @@ def memory_report(out_dir: str | Path, size: str | None = None) -> MemoryReport:
             rep.sections[obj] = {"text": text, "data": data, "bss": bss, "rodata": rod}
         rep.rodata = rep.sections.get("tsc_data.o", {}).get("rodata", 0)
         rep.est_rodata = rep.sections.get("tsc_est_data.o", {}).get("rodata", 0)
+    daqp_fns = {fn for src in daqp_sources(out) for fn in
+                call_graph((out / src).read_text())}
+    rep.daqp_largest_frame = max((rep.stack.get(fn, 0) for fn in daqp_fns), default=0)
     lib = out / LIB_NAME
     if lib.exists():
         so = ctypes.CDLL(str(lib))
         if hasattr(so, "tsc_ctx_size"):
             so.tsc_ctx_size.restype = ctypes.c_uint32
             rep.ctx_size = int(so.tsc_ctx_size())
+        if daqp_fns and hasattr(so, "tsc_daqp_arena_bytes"):
+            ctx = ctypes.create_string_buffer(rep.ctx_size)
+            so.tsc_init(ctx)
+            so.tsc_daqp_arena_bytes.restype = ctypes.c_uint32
+            rep.daqp_arena_bytes = int(so.tsc_daqp_arena_bytes(ctx))
         if rep.estimator:
             so.tsc_est_ctx_size.restype = ctypes.c_uint32
             rep.est_ctx_size = int(so.tsc_est_ctx_size())

@@ -1,7 +1,11 @@
-"""``truck-hil codegen --out DIR [--design-params FILE] [--preset P] [--float-tables] [--build]
-[--cross-cc CC --cross-flags F] [--estimator none|kalman [--sensors FILE]]``: generate the MPC
-controller (solver, fallback, passivity check, CAN frames) as a C99 library, with
-``--estimator kalman`` also the daemon's state estimator (docs/embedded-c.md)."""
+"""``truck-hil codegen --out DIR [--solver daqp|ipm] [--design-params FILE] [--preset P]
+[--float-tables] [--build] [--cross-cc CC --cross-flags F] [--estimator none|kalman [--sensors
+FILE]]``: generate the MPC controller (solver, fallback, passivity check, CAN frames) as a C99
+library, with ``--estimator kalman`` also the daemon's state estimator (docs/embedded-c.md).
+
+--solver daqp (the default, mpc-daqp-c): the exact DAQP path with DAQP's C library in DIR/daqp
+(fetched once from the package index, controller/codegen/daqp_source.py) and the interior point
+as its fallback; ipm (mpc-c): the interior point alone, no third-party code."""
 
 from __future__ import annotations
 
@@ -18,6 +22,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="design-model parameter YAML (default: the loaded truck)")
     p.add_argument("--params", metavar="FILE",
                    help="truck parameter YAML for the damper region (default: the loaded truck)")
+    p.add_argument("--solver", default="daqp", choices=("daqp", "ipm"),
+                   help="daqp (default: exact, warm-started DAQP with the interior point as its "
+                        "fallback; measured 0.45x the interior point's p50 per cycle) or ipm "
+                        "(the interior point alone)")
     p.add_argument("--preset", default="tuned", choices=("tuned", "thesis"),
                    help="MPC settings preset (controller/mpc/formulation.py PRESETS)")
     p.add_argument("--float-tables", action="store_true",
@@ -45,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from controller.codegen import build, emit, export_controller, memory_report
     from controller.codegen.build import BuildError, cross_compile
+    from controller.codegen.daqp_source import DaqpSourceError
     from controller.codegen.export import export_estimator
     from controller.estimation.online import make_estimator
     from controller.mpc.controller import make_mpc
@@ -61,15 +70,19 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"truck-hil codegen: {exc}", file=sys.stderr)
         return 2
-    ctrl = make_mpc(params, {"design_params": design, "preset": args.preset})
+    ctrl = make_mpc(params, {"design_params": design, "preset": args.preset}, args.solver)
     data = export_controller(ctrl)
     est = None
     if sensors is not None:
         est = export_estimator(make_estimator(ctrl.design_params, sensors)[0])
-    files = emit(data, args.out, table_type="float" if args.float_tables else "double",
-                 estimator=est)
+    try:
+        files = emit(data, args.out, table_type="float" if args.float_tables else "double",
+                     estimator=est)
+    except DaqpSourceError as exc:
+        print(f"truck-hil codegen: {exc}", file=sys.stderr)
+        return 1
     report: dict = {"out": str(args.out), "files": [f.name for f in files],
-                    "dimensions": data.ints, "preset": args.preset,
+                    "dimensions": data.ints, "preset": args.preset, "solver": args.solver,
                     "tables": "float" if args.float_tables else "double"}
     if est is not None:
         report["estimator"] = {"kind": "kalman", "sensors": args.sensors or "default",
@@ -100,8 +113,11 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"generated {len(files)} files in {args.out}: {', '.join(report['files'])}")
     d = data.ints
+    solver = (f"DAQP (<= {d['DAQP_MAX_ITER_CYCLE']} iterations a cycle, {d['DAQP_MAX_RESOLVES']} "
+              f"re-solves) with the {d['N_ITER']}-iteration interior point as its fallback"
+              if args.solver == "daqp" else f"{d['N_ITER']} Newton iterations")
     print(f"MPC: nx {d['NX']}, inputs {d['NU']}, passivity rows {d['NPASS']}, output rows "
-          f"{d['NY4']}, rattle rows <= {d['RS_MAX']}, {d['N_ITER']} Newton iterations")
+          f"{d['NY4']}, rattle rows <= {d['RS_MAX']}, {solver}")
     if est is not None:
         print(f"estimator: {est.notes['settings']}; {est.ints['NREAD']} readings in, "
               f"{est.ints['NX']} states out (tsc_est.h)")

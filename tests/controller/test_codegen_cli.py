@@ -27,7 +27,7 @@ def test_codegen_command_writes_builds_and_reports(tmp_path, capsys):
 
 def test_codegen_thesis_preset_and_makefile(tmp_path, capsys):
     out = tmp_path / "thesis"
-    assert main(["codegen", "--out", str(out), "--preset", "thesis"]) == 0
+    assert main(["codegen", "--out", str(out), "--preset", "thesis", "--solver", "ipm"]) == 0
     text = capsys.readouterr().out
     assert "generated 6 files" in text
     assert "#define TSC_NZ 0" in (out / "tsc_config.h").read_text()
@@ -36,6 +36,22 @@ def test_codegen_thesis_preset_and_makefile(tmp_path, capsys):
     p = subprocess.run(["make", "-s", "libtsc.a"], cwd=out, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert (out / "libtsc.a").is_file() and (out / "tsc.su").is_file()
+
+
+def test_codegen_default_is_the_daqp_path_with_its_library(tmp_path, capsys):
+    """The default solver (DAQP) brings DAQP's sources and licence; the Makefile builds them."""
+    out = tmp_path / "daqp"
+    assert main(["codegen", "--out", str(out), "--build", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["solver"] == "daqp" and rep["dimensions"]["SOLVER_DAQP"] == 1
+    assert "tsc_daqp.c" in rep["files"] and (out / "daqp" / "LICENSE").is_file()
+    mem = rep["memory"]
+    assert 0 < mem["daqp_arena_bytes"] <= 8 * rep["dimensions"]["DAQP_ARENA_DOUBLES"]
+    assert mem["daqp_largest_frame"] > 0 and mem["worst_stack"]["tsc_solve"] > 0
+    assert main(["codegen", "--out", str(out), "--solver", "ipm"]) == 0
+    text = capsys.readouterr().out
+    assert "Newton iterations" in text and "DAQP" not in text
+    assert not (out / "daqp").exists()
 
 
 def test_codegen_bad_params_file_is_a_clear_error(tmp_path, capsys):

@@ -324,7 +324,8 @@ def test_codegen_cli_estimator_option(tmp_path, capsys):
     nz = make_estimator(load_params())[0].z.size
     assert rep["estimator"]["dimensions"]["NZ"] == nz and rep["dimensions"]["NU"] == 28
     assert rep["memory"]["est_ctx_size"] > 0 and rep["memory"]["worst_stack"]["tsc_est_update"]
-    assert main(["codegen", "--out", str(tmp_path / "t"), "--estimator", "kalman"]) == 0
+    assert main(["codegen", "--out", str(tmp_path / "t"), "--estimator", "kalman", "--solver",
+                 "ipm"]) == 0
     text = capsys.readouterr().out
     assert "generated 11 files" in text and f"estimator: Kalman filter {nz} states" in text
     assert main(["codegen", "--out", str(tmp_path / "x"), "--sensors", "s.yaml"]) == 2
