@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from controller.codegen.build import CFLAGS, build, compiler
+from controller.codegen.build import CFLAGS, build, compiler, daqp_object, daqp_sources
 from controller.codegen.ctypes_controller import CController
-from controller.codegen.emitter import emit
+from controller.codegen.emitter import DAQP_DIR, emit
 from controller.codegen.export import export_controller
 from controller.mpc.controller import MpcController
 from hil.stats import unit_stats
@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=10.0,
                         help="random-road seconds after the start (default 10: ~3000 cycles)")
     parser.add_argument("--seed", type=int, default=0, help="road seed")
+    parser.add_argument("--solver", default="daqp", choices=("daqp", "ipm"),
+                        help="the MPC's solver path on both sides: daqp (mpc-daqp against "
+                             "mpc-daqp-c, the default) or ipm (mpc against mpc-c)")
     parser.add_argument("--t-start", type=float, default=5.0,
                         help="flat-road settling before the road starts, s (default 5)")
 
@@ -111,8 +114,11 @@ def run_harness(out: Path, harness: Path, stem: str, inputs: dict[str, np.ndarra
         The little-endian float64 contents of the times.bin the harness writes.
     """
     exe = out / f"{stem}_bench"
-    cmd = [compiler(), *CFLAGS, "-I", str(out), str(harness), str(out / f"{stem}.o"),
-           str(out / f"{stem}_data.o"), "-o", str(exe), "-lm"]
+    daqp = [str(out / "tsc_daqp.o"), *(str(out / daqp_object(s)) for s in daqp_sources(out))] \
+        if stem == "tsc" and daqp_sources(out) else []
+    inc = ["-I", str(out / DAQP_DIR / "include")] if daqp else []
+    cmd = [compiler(), *CFLAGS, "-I", str(out), *inc, str(harness), str(out / f"{stem}.o"),
+           str(out / f"{stem}_data.o"), *daqp, "-o", str(exe), "-lm"]
     subprocess.run(cmd, check=True, capture_output=True, cwd=out)
     paths = [out / name for name in inputs]
     for path, values in zip(paths, inputs.values(), strict=True):
@@ -141,7 +147,8 @@ def run(args: argparse.Namespace) -> dict:
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="tsc_bench_") as tmp:
         out = Path(tmp)
-        py = MpcController(params)
+        solver = getattr(args, "solver", "daqp")
+        py = MpcController(params, solver=solver)
         emit(export_controller(py), out)
         c = CController(build(out))
         pair = _Pair(py, c)
@@ -155,7 +162,8 @@ def run(args: argparse.Namespace) -> dict:
         t_solve, t_step = _native(out, states, frames)
     rep: dict = {"python": _summary(pair.t_py), "c_ctypes": _summary(pair.t_c),
            "c_native_solve": _summary(t_solve), "c_native_step": _summary(t_step)}
-    rep["_meta"] = finish(rep, load0, duration, max_rel_force_diff=pair.max_rel)
+    rep["_meta"] = finish(rep, load0, duration, max_rel_force_diff=pair.max_rel,
+                          solver=getattr(args, "solver", "daqp"))
     return rep
 
 
@@ -194,10 +202,11 @@ def table(report: dict, title: str, what: str, labels: dict[str, str], width: in
 
 def format_report(report: dict) -> str:
     meta = report.get("_meta", {})
-    labels = {"python": "python (mpc)", "c_ctypes": "C via ctypes", "c_native_solve":
+    py = {"daqp": "mpc-daqp", "ipm": "mpc"}.get(meta.get("solver", "ipm"), "mpc")
+    labels = {"python": f"python ({py})", "c_ctypes": "C via ctypes", "c_native_solve":
               "C tsc_solve", "c_native_step": "C tsc_step"}
     lines = table(report, "C controller vs Python MPC per cycle, closed-loop random road, "
-                  "same run", "controller", labels, 16)
+                  "same run", "controller", labels, 18)
     lines.append(f"(native = the same states replayed through a C harness, {meta.get('cflags')};"
                  f" largest relative force difference C vs Python in the run: "
                  f"{meta.get('max_rel_force_diff', float('nan')):.1e})")
