@@ -20,7 +20,9 @@ bus:  # CAN bus (opened with dbc.bus.open_bus; any python-can interface except u
   filter_pgns: false
 
 controller:  # the control law, built once in the solver process
-  name: mpc                       # controller name of controller.registry
+  # controller name of controller.registry (default mpc-daqp: the exact DAQP path, measured
+  # 0.52x the interior point's p50 per cycle at the same comfort; docs/control.md 'DAQP path')
+  name: mpc-daqp
   # truck parameter YAML of the real truck (null: loaded truck); gives the passivity region and
   # the passive coefficient
   params: null
@@ -28,8 +30,8 @@ controller:  # the control law, built once in the solver process
   time_budget: 0.0025             # s, solver budget set on anytime controllers (time_budget_s)
   # where the controller runs: process (own solver process; measured faster here), thread (a
   # solver thread of the daemon: only for solves that release the GIL or are short), inline (in
-  # the loop thread: no IPC; only constant, passive); auto = thread for constant, mpc-c,
-  # passive, else process
+  # the loop thread: no IPC; only constant, passive); auto = thread for constant, mpc-c, mpc-
+  # daqp-c, passive, else process
   executor: process
   # how the solver process is started (executor process): forkserver forks it from a server
   # started once with the controller's modules imported, so a restart after a solver crash skips

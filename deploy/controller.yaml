@@ -8,7 +8,7 @@ bus:
   channel: vcan0
   bitrate: null          # set for hardware interfaces (e.g. 500000); null for vcan
 controller:
-  name: mpc              # mpc (interior point), mpc-osqp, passive, skyhook, ...
+  name: mpc-daqp         # mpc-daqp (exact DAQP, the default), mpc (interior point), passive, ...
 realtime:
   sched_fifo: false      # true needs CAP_SYS_NICE / LimitRTPRIO (warned and skipped if denied)
   priority: 50

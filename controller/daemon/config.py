@@ -17,10 +17,10 @@ from typing import Any
 from dbc.sequence import ALIAS_CYCLES
 from plant.params.yaml_file import read_yaml
 
-# Controllers whose solve either releases the GIL (mpc-c: one ctypes call into the generated C
-# solver) or is a few numpy operations on 4-vectors: they may run in a solver thread of the
+# Controllers whose solve either releases the GIL (mpc-c, mpc-daqp-c: one ctypes call into the
+# generated C solver) or is a few numpy operations on 4-vectors: they may run in a solver thread of the
 # daemon (controller.executor thread / auto), where a hung solve cannot hold up the timing path.
-THREAD_SAFE_CONTROLLERS = frozenset({"mpc-c", "passive", "constant"})
+THREAD_SAFE_CONTROLLERS = frozenset({"mpc-c", "mpc-daqp-c", "passive", "constant"})
 # Controllers whose command is a fixed, bounded handful of numpy operations on 4-vectors (no
 # iteration, no solver): they may run inline in the loop thread (controller.executor inline),
 # where nothing can hang that would not stop the loop itself anyway.
@@ -66,7 +66,10 @@ class BusConfig:
 class ControllerSection:
     """Section ``controller``: the control law and where it runs."""
 
-    name: str = _f("mpc", kind="str", doc="controller name of controller.registry")
+    name: str = _f("mpc-daqp", kind="str",
+                   doc="controller name of controller.registry (default mpc-daqp: the exact DAQP "
+                       "path, measured 0.52x the interior point's p50 per cycle at the same "
+                       "comfort; docs/control.md 'DAQP path')")
     params: str | None = _f(None, kind="str", nullable=True,
                             doc="truck parameter YAML of the real truck (null: loaded truck); "
                                 "gives the passivity region and the passive coefficient")
