@@ -52,6 +52,7 @@ from tests.hil.vcan_judging import (
     picked_bursts,
     stall_testing,
     state_time,
+    unanswered_events,
     wait_for_bursts,
 )
 
@@ -416,10 +417,12 @@ def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
 # of 3 CI runs judged nothing). The plant runs until the daemon began the last burst, then
 # AFTER_PLAN_S.
 STALL_PLAN = ((250, ("slow", "slow")), (350, ("slow",)), (450, ("block",)))
-AFTER_ACTIVE = 40  # ACTIVE commands (0.2 s) before each burst: twice the watchdog's recovery
-PLAN_WAIT_S = 30.0  # s the test waits for the daemon to begin every burst
+AFTER_ACTIVE = 30  # ACTIVE commands (0.15 s) before each burst: more than the watchdog's 20
+# recovery cycles and the 25 states before the cycle after a slow burst (judge_stalls)
+PLAN_WAIT_S = 10.0  # s the test waits for the daemon to begin every burst (quiet: ~2.3 s)
 AFTER_PLAN_S = 1.5  # s of run after that: the recovery checks' 150 states and a margin
 QUIET_S = (AFTER_ACTIVE + 25) * 0.005  # s without a stop the daemon needs to begin a burst
+# (its recovery and the ACTIVE run)
 
 
 def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
@@ -436,7 +439,6 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
         aud, daemon = finish(rig)
     assert_passive_and_matched(aud, plant)
     applied_never_active(plant)
-    assert aud.summary["unanswered_states"] == 0
     by_state = {r.state_n: r for r in aud.records if r.state_n is not None}
     bursts = check_picks(picked_bursts(err), STALL_PLAN)
     judge_stalls(by_state, bursts, STALL_PLAN, input_fault_states(err), canaries.machine)
@@ -450,8 +452,13 @@ def test_slow_and_blocking_solves_fall_back_at_the_deadline(rig):
             for states in bursts for n in states if by_state[n].latency > bound]
     judge_late_events(canaries.daemon, late, "stalled cycle(s) answered after the deadline")
     judge_unasked(bursts, STALL_PLAN, by_state, canaries.machine)
-    judge_plan_made(bursts, STALL_PLAN, by_state, canaries.machine, aud.state_times[0],
-                    aud.state_times[-1], QUIET_S)
+    judge_plan_made(bursts, STALL_PLAN, by_state, canaries.daemon, aud.state_times[-1],
+                    QUIET_S)
+    # every state answered: a state the daemon could not get to before it was MAX_STATE_AGE
+    # old is the machine's (or the rig's) only if that is where its time went (last: the
+    # likeliest XFAIL on a stalling machine must not hide the checks above)
+    judge_late_events(canaries.daemon, unanswered_events(aud, 0.005, MAX_STATE_AGE, SEND_AT),
+                      "run(s) of unanswered states")
 
 
 # -- watchdogs: corrupted, stale, out-of-range, foreign frames, stopped stream -------------------

@@ -4,6 +4,8 @@ and canary reports (no rig, no timing)."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 
 from controller.daemon.injection import InjectionPlan
@@ -16,6 +18,7 @@ from tests.hil.vcan_judging import (
     judge_plan_made,
     judge_stalls,
     stall_testing,
+    unanswered_events,
 )
 
 XFAIL, FAIL = pytest.xfail.Exception, pytest.fail.Exception
@@ -97,13 +100,29 @@ def test_a_burst_s_first_state_after_active_is_a_deadline_fallback_unless_it_cam
 
 def test_a_plan_not_made_is_the_machine_s_only_if_it_never_left_the_daemon_quiet():
     by = states({})
-    made = [[250, 251]]
-    judge_plan_made([[250, 251], [350], [450]], STALL_PLAN, by, None, 0.0, 4.0, 0.3)
-    stops_every_200ms = canary([(1.25 + 0.2 * k, 5.0) for k in range(14)])
+    made = [[250, 251]]  # the next burst due at state 350 (1.75 s)
+    judge_plan_made([[250, 251], [350], [450]], STALL_PLAN, by, None, 4.0, 0.3)
+    stops_every_200ms = canary([(1.8 + 0.2 * k, 5.0) for k in range(11)])
     with pytest.raises(XFAIL):
-        judge_plan_made(made, STALL_PLAN, by, stops_every_200ms, 0.0, 3.99, 0.3)
+        judge_plan_made(made, STALL_PLAN, by, stops_every_200ms, 3.99, 0.3)
     with pytest.raises(FAIL):  # one quiet stretch long enough was left
-        judge_plan_made(made, STALL_PLAN, by, canary([(1.3, 5.0), (2.0, 5.0)]), 0.0, 3.99, 0.3)
+        judge_plan_made(made, STALL_PLAN, by, canary([(1.8, 5.0), (2.0, 5.0)]), 3.99, 0.3)
     with pytest.raises(FAIL):  # stops too short to break an ACTIVE run
-        judge_plan_made(made, STALL_PLAN, by, canary([(1.25 + 0.2 * k, 1.0) for k in range(14)]),
-                        0.0, 3.99, 0.3)
+        judge_plan_made(made, STALL_PLAN, by, canary([(1.8 + 0.2 * k, 1.0) for k in range(11)]),
+                        3.99, 0.3)
+    with pytest.raises(AssertionError, match="ended before state 350"):
+        judge_plan_made(made, STALL_PLAN, states({}, n=300), stops_every_200ms, 1.49, 0.3)
+
+
+def test_a_run_of_unanswered_states_is_a_late_event_of_its_own_window():
+    aud = SimpleNamespace(first_state_t=100.0, state_times=[100.0], summary={
+        "unanswered_states": 3, "unanswered_at": [{"t_s": 4.7, "states": 1},
+                                                  {"t_s": 6.0, "states": 2}]})
+    ev = unanswered_events(aud, TS, 0.045, 0.0035)
+    assert [e for run in ev for e in run] == pytest.approx([104.7, 104.745, 0.0415,
+                                                            106.0, 106.05, 0.0465])
+    # the first explained by a 45 ms stop inside its window, a 30 ms one is not enough
+    assert canary([(104.746, 45.0)]).explains(*ev[0])
+    assert not canary([(104.74, 30.0)]).explains(*ev[0])
+    aud.summary = {"unanswered_states": 0, "unanswered_at": []}
+    assert unanswered_events(aud, TS, 0.045, 0.0035) == []

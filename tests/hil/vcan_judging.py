@@ -9,14 +9,18 @@ daemon's own rule, and the deadline rule is judged on every run. What the machin
 cause, the only XFAILs left (:func:`judge_stalls`, :func:`plan_shortfall`): a stop between the
 picked state's request and the watchdog's verdict on it (it arrived late: a logged input fault,
 not a deadline fallback), a stop that left a burst's later state stale (skipped, never asked),
-a stop before the state after a slow one (its stale states extend the watchdog's recovery), and
-a machine that never left the daemon ``after_active`` quiet cycles to begin the next burst.
+a stop before the state after a slow one (its stale states extend the watchdog's recovery), a
+machine that never left the daemon ``after_active`` quiet cycles to begin the next burst, and,
+as in every timing check, a stalled cycle answered late or a state left unanswered inside a
+stop that took at least that time (:func:`judge_late_events`). The run lasts until the plan is
+made, so on a machine that stops often it is longer than a fixed run, with more such stops.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -112,6 +116,25 @@ def wait_for_bursts(err_file: Path, bursts: int, timeout: float, *procs) -> None
         time.sleep(0.1)
 
 
+def unanswered_events(aud, period: float, max_age: float, send_at: float
+                      ) -> list[tuple[float, float, float]]:
+    """The audit's runs of unanswered states (``unanswered_at``: the longest ones) as late
+    events for :func:`judge_late_events`: a run of k states starting at t0 is the machine's
+    (or the rig's) only if the daemon lost all but its send time ``send_at`` of each state's
+    ``max_age`` (the age up to which it answers, late, with a fallback) over the run: the
+    window [t0, t0 + (k - 1) period + max_age], excess (k - 1) period + max_age - send_at."""
+    s = aud.summary
+    if not s["unanswered_states"]:
+        return []
+    t_first = aud.first_state_t if aud.first_state_t is not None else aud.state_times[0]
+    out = []
+    for run in s["unanswered_at"]:
+        t0, span = t_first + run["t_s"], (run["states"] - 1) * period
+        out.append((t0, t0 + span + max_age, span + max_age - send_at))
+    # runs beyond those listed are shorter than every listed one: judged by the listed ones
+    return out
+
+
 def state_time(by_state: dict, n: int) -> float:
     """Bus time (s) state n completed, from its answer's record (nan: not answered)."""
     r = by_state.get(n)
@@ -152,20 +175,22 @@ def judge_unasked(bursts: list[list[int]], plan: Plan, by_state: dict,
 
 
 def judge_plan_made(bursts: list[list[int]], plan: Plan, by_state: dict,
-                    canary: CanaryReport | None, t0: float, t1: float, quiet_s: float) -> None:
-    """Every burst of the plan was begun, or the machine never left the daemon ``quiet_s``
-    without a stop (>= STOP_S) after the last burst made (from ``t0`` if none) to the run's
-    end ``t1``: then it had no ACTIVE run to begin the next one after (XFAIL); else a failure.
-    """
+                    canary: CanaryReport | None, t_end: float, quiet_s: float) -> None:
+    """Every burst of the plan was begun, or from the next burst's due state to the run's end
+    ``t_end`` the daemon never had ``quiet_s`` without losing STOP_S or more at once to the
+    machine or the rig above it (``canary``: the contention canary), the ACTIVE run the burst
+    waits for (XFAIL); else a failure."""
     if len(bursts) == len(plan):
         return
-    if bursts:
-        t0 = state_time(by_state, bursts[-1][0])
-    stops = sorted(t for t, ms in canary.stalls(t0, t1) if ms >= STOP_S * 1e3) if canary else []
-    edges = [t0, *stops, t1]
+    i = len(bursts)
+    due = bursts[-1][0] + plan[i][0] - plan[i - 1][0] if bursts else plan[0][0]
+    t0 = state_time(by_state, due)
+    assert not math.isnan(t0), f"the run ended before state {due}, where burst {i} was due"
+    stops = [t for t, ms in canary.stalls(t0, t_end) if ms >= STOP_S * 1e3] if canary else []
+    edges = [t0, *sorted(stops), t_end]
     longest = max(b - a for a, b in zip(edges, edges[1:], strict=False))
-    what = (f"{len(bursts)} of {len(plan)} bursts begun; the longest stretch without a machine "
-            f"stop from {t0:.2f} to the end {t1:.2f}: {longest:.2f} s")
+    what = (f"{i} of {len(plan)} bursts begun; from state {due} (due) to the end the longest "
+            f"stretch without a stop >= {STOP_S * 1e3:g} ms: {longest:.2f} s")
     if canary is not None and longest < quiet_s:
         pytest.xfail(f"{what}, under the {quiet_s:.2f} s a burst waits for ({canary.describe()})")
     pytest.fail(f"{what}: the daemon never had the ACTIVE run to begin the next burst")
