@@ -6,14 +6,15 @@ The stalls: each burst of the plan begins at the first state after ``after_activ
 consecutive ACTIVE commands (controller/daemon/injection.py), and the daemon logs each state it
 stalled (event ``injection``). So the first state of every burst follows an ACTIVE cycle by the
 daemon's own rule, and the deadline rule is judged on every run. What the machine can still
-cause, the only XFAILs left (:func:`judge_stalls`, :func:`plan_shortfall`): a stop between the
-picked state's request and the watchdog's verdict on it (it arrived late: a logged input fault,
-not a deadline fallback), a stop that left a burst's later state stale (skipped, never asked),
-a stop before the state after a slow one (its stale states extend the watchdog's recovery), a
-machine that never left the daemon ``after_active`` quiet cycles to begin the next burst, and,
-as in every timing check, a stalled cycle answered late or a state left unanswered inside a
-stop that took at least that time (:func:`judge_late_events`). The run lasts until the plan is
-made, so on a machine that stops often it is longer than a fixed run, with more such stops.
+cause, the only XFAILs left (:func:`judge_stalls`, :func:`judge_unasked`,
+:func:`judge_plan_made`): a stop between the picked state's request and the watchdog's verdict
+on it (it arrived late: a logged input fault, not a deadline fallback), a stop that left a
+burst's later state stale (skipped, never asked), a stop before the state after a slow one (its
+stale states extend the watchdog's recovery), a machine that never left the daemon the quiet
+stretch it needs to begin the next burst, and, as in every timing check, a stalled cycle
+answered late or a state left unanswered inside a stop that took at least that time
+(:func:`judge_late_events`). The run lasts until the plan is made, so on a machine that stops
+often it is longer than a fixed run, with more such stops.
 """
 
 from __future__ import annotations
