@@ -1,6 +1,6 @@
 """``truck-hil demo``: plant emulator + controller daemon closing the loop on a CAN bus.
 
-    truck-hil demo [--interface virtual] [--channel NAME] [--controller mpc] [--duration 15]
+    truck-hil demo [--interface virtual] [--channel NAME] [--controller mpc-daqp] [--duration 15]
         [--settle 5] [--clock realtime|lockstep] [--no-rt] [--json] [--out ./out/demo]
 
 Default: python-can's in-process ``virtual`` bus (no hardware, no root). The virtual bus does
@@ -33,7 +33,7 @@ from controller.realtime import PLANT_PRIORITY
 from hil.plant_config import CLOCKS
 from hil.rig import ANSWER_WAIT_S, demo_ok, run_rig, timing_from, unanswered_skips
 
-DEFAULT_CONTROLLER = "mpc"
+DEFAULT_CONTROLLER = "mpc-daqp"  # the daemon's default (controller/daemon/config.py)
 DEMO_DURATION = 15.0  # s of random road after the settling
 DEMO_SETTLE = 5.0  # s of flat road first (thesis: 5 s settling)
 
