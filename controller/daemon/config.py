@@ -18,8 +18,9 @@ from dbc.sequence import ALIAS_CYCLES
 from plant.params.yaml_file import read_yaml
 
 # Controllers whose solve either releases the GIL (mpc-c, mpc-daqp-c: one ctypes call into the
-# generated C solver) or is a few numpy operations on 4-vectors: they may run in a solver thread of the
-# daemon (controller.executor thread / auto), where a hung solve cannot hold up the timing path.
+# generated C solver) or is a few numpy operations on 4-vectors: they may run in a solver thread
+# of the daemon (controller.executor thread / auto), where a hung solve cannot hold up the timing
+# path.
 THREAD_SAFE_CONTROLLERS = frozenset({"mpc-c", "mpc-daqp-c", "passive", "constant"})
 # Controllers whose command is a fixed, bounded handful of numpy operations on 4-vectors (no
 # iteration, no solver): they may run inline in the loop thread (controller.executor inline),
