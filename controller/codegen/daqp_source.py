@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -61,26 +62,35 @@ def unpack_sdist(archive: Path, dest: Path) -> Path:
     if digest != SDIST_SHA256:
         raise DaqpSourceError(f"{archive}: SHA-256 {digest} is not the pinned daqp "
                               f"{DAQP_VERSION} source archive ({SDIST_SHA256})")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="daqp-", dir=dest.parent))
+    try:
+        _extract(archive, tmp)
+        if not _complete(tmp):
+            raise DaqpSourceError(f"{archive}: no complete DAQP C library in it")
+        if not dest.exists():  # else another process unpacked it meanwhile
+            tmp.rename(dest)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dest
+
+
+def _extract(archive: Path, into: Path) -> None:
+    """LICENSE and csrc/ of the release's top directory into ``into`` (nothing else)."""
     top = f"daqp-{DAQP_VERSION}/"
     with tarfile.open(archive, "r:gz") as tar:
-        members = [m for m in tar.getmembers() if m.isfile() and (
-            m.name == top + "LICENSE" or m.name.startswith(top + "csrc/"))]
-        tmp = Path(tempfile.mkdtemp(prefix="daqp-", dir=dest.parent))
-        for m in members:
+        for m in tar.getmembers():
+            if not m.isfile() or not (m.name == top + "LICENSE"
+                                      or m.name.startswith(top + "csrc/")):
+                continue
             rel = Path(m.name[len(top):])
             if ".." in rel.parts:
                 raise DaqpSourceError(f"{archive}: member {m.name!r} leaves the release")
-            out = tmp / rel
+            out = into / rel
             out.parent.mkdir(parents=True, exist_ok=True)
             src = tar.extractfile(m)
             assert src is not None
             out.write_bytes(src.read())
-    if not _complete(tmp):
-        raise DaqpSourceError(f"{archive}: no complete DAQP C library in it")
-    if dest.exists():  # another process unpacked it meanwhile
-        return dest
-    tmp.rename(dest)
-    return dest
 
 
 def fetch(dest: Path) -> Path:

@@ -20,7 +20,13 @@ import pytest
 from controller.codegen import build, emit, export_controller
 from controller.codegen.build import daqp_object, daqp_sources
 from controller.codegen.ctypes_controller import CController, make_c_mpc
-from controller.codegen.daqp_source import DAQP_SOURCES, DaqpSourceError, daqp_source, unpack_sdist
+from controller.codegen.daqp_source import (
+    DAQP_SOURCES,
+    DaqpSourceError,
+    cache_dir,
+    daqp_source,
+    unpack_sdist,
+)
 from controller.codegen.export import daqp_arena_doubles
 from controller.mpc.controller import MpcController
 from controller.mpc.daqp_solver import DaqpSolver
@@ -175,12 +181,19 @@ def test_sources_pinned_and_complete():
 
 
 def test_env_directory_must_hold_the_sources(tmp_path, monkeypatch):
+    """TSC_DAQP_SRC wins over the cache; a directory without the sources is a clear error."""
+    root = daqp_source()
+    shutil.copytree(root, tmp_path / "d")
     monkeypatch.setenv("TSC_DAQP_SRC", str(tmp_path))
     with pytest.raises(DaqpSourceError, match=f"TSC_DAQP_SRC={tmp_path}: no csrc"):
         daqp_source()
-    shutil.copytree(daqp_source.__globals__["cache_dir"](), tmp_path / "d")
     monkeypatch.setenv("TSC_DAQP_SRC", str(tmp_path / "d"))
     assert daqp_source() == tmp_path / "d"
+    monkeypatch.delenv("TSC_DAQP_SRC")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty"))
+    assert cache_dir() == tmp_path / "empty" / "truck-hil" / "daqp-0.11.0"
+    with pytest.raises(DaqpSourceError, match="not in"):
+        daqp_source(fetch_missing=False)
 
 
 def test_archive_with_another_hash_is_refused(tmp_path):
@@ -194,3 +207,37 @@ def test_archive_with_another_hash_is_refused(tmp_path):
     with pytest.raises(DaqpSourceError, match="SHA-256 .* is not the pinned"):
         unpack_sdist(archive, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def _archive(path, names: list[str]) -> None:
+    with tarfile.open(path, "w:gz") as tar:
+        for name in names:
+            info = tarfile.TarInfo(name)
+            info.size = 1
+            tar.addfile(info, io.BytesIO(b"x"))
+
+
+def test_archive_with_the_pinned_hash_unpacks_only_licence_and_csrc(tmp_path, monkeypatch):
+    import controller.codegen.daqp_source as ds
+
+    top = "daqp-0.11.0/"
+    names = [top + "LICENSE", top + "csrc/include/daqp.h", top + "setup.py",
+             *(top + "csrc/src/" + n for n in DAQP_SOURCES)]
+    archive = tmp_path / "ok.tar.gz"
+    _archive(archive, names)
+    monkeypatch.setattr(ds, "SDIST_SHA256", ds.sha256_of(archive))
+    root = unpack_sdist(archive, tmp_path / "out")
+    assert root == tmp_path / "out" and (root / "csrc" / "src" / "api.c").is_file()
+    assert not (root / "setup.py").exists()  # only what the C build needs
+    bad = tmp_path / "bad.tar.gz"
+    _archive(bad, [*names, top + "csrc/../../evil.c"])
+    monkeypatch.setattr(ds, "SDIST_SHA256", ds.sha256_of(bad))
+    with pytest.raises(DaqpSourceError, match="leaves the release"):
+        unpack_sdist(bad, tmp_path / "out2")
+    short = tmp_path / "short.tar.gz"
+    _archive(short, names[:2])
+    monkeypatch.setattr(ds, "SDIST_SHA256", ds.sha256_of(short))
+    with pytest.raises(DaqpSourceError, match="no complete DAQP C library"):
+        unpack_sdist(short, tmp_path / "out3")
+    # nothing is left behind by the refused archives
+    assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["out"]
