@@ -24,7 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from controller.codegen.build import CFLAGS, build, compiler, daqp_object, daqp_sources
+from controller.codegen.build import (
+    CFLAGS,
+    build,
+    compiler,
+    daqp_object,
+    daqp_sources,
+    memory_report,
+)
 from controller.codegen.ctypes_controller import CController
 from controller.codegen.emitter import DAQP_DIR, emit
 from controller.codegen.export import export_controller
@@ -34,6 +41,7 @@ from plant.params import load_params
 from plant.state import Measurement
 
 HARNESS = Path(__file__).resolve().parents[2] / "controller" / "codegen" / "bench_main.c"
+STACK_HARNESS = HARNESS.with_name("stack_main.c")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -128,6 +136,34 @@ def run_harness(out: Path, harness: Path, stem: str, inputs: dict[str, np.ndarra
     return np.fromfile(out / "times.bin", dtype="<f8")
 
 
+def state_frames(states: np.ndarray) -> np.ndarray:
+    """(n, 40) bytes: the five TruckState frames of each state (n, 22), clipped into the DBC
+    range, seq = row number, 19.4 m/s."""
+    from dbc.codec import Codec, TruckStateFrame
+
+    codec = Codec()
+    lo, hi, _, _ = codec.state_limits()
+    return np.array([[b for m in codec.encode_state(TruckStateFrame(
+        seq=k, x=np.clip(x, lo, hi), speed=19.4)) for b in m.data]
+        for k, x in enumerate(states)], dtype=np.uint8)
+
+
+def stack_high_water(out: Path, states: np.ndarray, codec_frames: np.ndarray) -> dict[str, int]:
+    """Measured stack (bytes) of tsc_init + tsc_solve and of tsc_init + tsc_step over these
+    states (controller/codegen/stack_main.c: a painted thread stack, less what a thread that
+    does nothing touches), beside the static worst case of our own code (memory_report).
+
+    On the DAQP path the measured figure includes DAQP's calls, which the static one cannot.
+    """
+    n = states.shape[0]
+    base, solve, step = run_harness(out, STACK_HARNESS, "tsc", {
+        "states.bin": states.astype("<f8"), "frames.bin": codec_frames.astype(np.uint8)}, n)
+    static = memory_report(out).worst_stack
+    return {"tsc_solve": int(solve - base), "tsc_step": int(step - base),
+            "tsc_solve_static": static.get("tsc_solve", 0),
+            "tsc_step_static": static.get("tsc_step", 0)}
+
+
 def _native(out: Path, states: np.ndarray, codec_frames: np.ndarray) -> tuple[np.ndarray, ...]:
     n = states.shape[0]
     t = run_harness(out, HARNESS, "tsc", {"states.bin": states.astype("<f8"),
@@ -136,7 +172,6 @@ def _native(out: Path, states: np.ndarray, codec_frames: np.ndarray) -> tuple[np
 
 
 def run(args: argparse.Namespace) -> dict:
-    from dbc.codec import Codec, TruckStateFrame
     from hil.offline import PLANT_DT, run_closed_loop
     from plant.scenarios import build_scenario
 
@@ -154,16 +189,13 @@ def run(args: argparse.Namespace) -> dict:
         pair = _Pair(py, c)
         run_closed_loop(params, exc, pair)
         states = np.array(pair.states)
-        codec = Codec()
-        lo, hi, _, _ = codec.state_limits()
-        frames = np.array([[b for m in codec.encode_state(TruckStateFrame(
-            seq=k, x=np.clip(x, lo, hi), speed=19.4)) for b in m.data]
-            for k, x in enumerate(states)], dtype=np.uint8)
+        frames = state_frames(states)
         t_solve, t_step = _native(out, states, frames)
+        stack = stack_high_water(out, states, frames)
     rep: dict = {"python": _summary(pair.t_py), "c_ctypes": _summary(pair.t_c),
            "c_native_solve": _summary(t_solve), "c_native_step": _summary(t_step)}
     rep["_meta"] = finish(rep, load0, duration, max_rel_force_diff=pair.max_rel,
-                          solver=getattr(args, "solver", "daqp"))
+                          solver=getattr(args, "solver", "daqp"), stack_bytes=stack)
     return rep
 
 
@@ -210,4 +242,9 @@ def format_report(report: dict) -> str:
     lines.append(f"(native = the same states replayed through a C harness, {meta.get('cflags')};"
                  f" largest relative force difference C vs Python in the run: "
                  f"{meta.get('max_rel_force_diff', float('nan')):.1e})")
+    st = meta.get("stack_bytes")
+    if st:
+        lines.append(f"stack measured over the run's states (painted thread stack): tsc_solve "
+                     f"{st['tsc_solve']} B, tsc_step {st['tsc_step']} B; static worst case of "
+                     f"our own code {st['tsc_solve_static']} / {st['tsc_step_static']} B")
     return "\n".join(lines)

@@ -241,3 +241,35 @@ def test_archive_with_the_pinned_hash_unpacks_only_licence_and_csrc(tmp_path, mo
         unpack_sdist(short, tmp_path / "out3")
     # nothing is left behind by the refused archives
     assert sorted(p.name for p in tmp_path.iterdir() if p.is_dir()) == ["out"]
+
+
+def test_measured_stack_matches_the_static_bound_and_counts_daqp(params, gen, tmp_path):
+    """The painted-stack harness: on the interior-point build (fully bounded statically) it
+    measures the static worst case of tsc_solve within the harness's own frame; on the DAQP
+    build it measures DAQP's calls too, which the static figure of our code cannot."""
+    from hil.benchmarks.c_controller import stack_high_water, state_frames
+
+    ctrl = MpcController(params, solver="daqp")
+    states: list[np.ndarray] = []
+
+    class Recorder:
+        name = "recorder"
+
+        def reset(self):
+            ctrl.reset()
+
+        def command(self, meas):
+            states.append(meas.x.copy())
+            return ctrl.command(meas)
+
+    run_closed_loop(params, build_scenario("bump-double", params, PLANT_DT, duration=1.0,
+                                           t_start=0.2), Recorder())
+    x = np.array(states)
+    frames = state_frames(x)
+    emit(export_controller(MpcController(params)), tmp_path)
+    build(tmp_path)
+    ipm = stack_high_water(tmp_path, x, frames)
+    assert ipm["tsc_solve_static"] <= ipm["tsc_solve"] <= ipm["tsc_solve_static"] + 256, ipm
+    assert ipm["tsc_step_static"] <= ipm["tsc_step"] <= ipm["tsc_step_static"] + 256, ipm
+    dq = stack_high_water(gen[1], x, frames)
+    assert dq["tsc_solve"] > dq["tsc_solve_static"] + 256, dq  # DAQP's frames are in it
