@@ -38,6 +38,10 @@ else
     "${PIP[@]}" -e .
 fi
 # DAQP's C sources for the generated C MPC on the DAQP path (mpc-daqp-c), pinned by SHA-256,
-# into ~/.cache/truck-hil (controller/codegen/daqp_source.py; TSC_DAQP_SRC overrides).
-.venv/bin/python -c 'from controller.codegen.daqp_source import daqp_source; daqp_source()'
+# into ~/.cache/truck-hil (controller/codegen/daqp_source.py; TSC_DAQP_SRC overrides). Only the
+# generated C needs them: without them the rest works, and codegen says what is missing.
+if ! .venv/bin/python -c 'from controller.codegen.daqp_source import daqp_source; daqp_source()'; then
+    echo "setup.sh: warning: DAQP's C sources not fetched; truck-hil codegen --solver daqp and" \
+        "mpc-daqp-c need them (set TSC_DAQP_SRC to an unpacked daqp-0.11.0 source archive)" >&2
+fi
 echo "setup.sh: ready: $(.venv/bin/python --version), .venv/bin/truck-hil"
