@@ -20,8 +20,8 @@ bus:  # CAN bus (opened with dbc.bus.open_bus; any python-can interface except u
   filter_pgns: false
 
 controller:  # the control law, built once in the solver process
-  # controller name of controller.registry (default mpc-daqp: the exact DAQP path, measured
-  # 0.52x the interior point's p50 per cycle at the same comfort; docs/control.md 'DAQP path')
+  # controller name of controller.registry (default mpc-daqp: the exact DAQP path, chosen by
+  # measurement: docs/control.md 'DAQP path')
   name: mpc-daqp
   # truck parameter YAML of the real truck (null: loaded truck); gives the passivity region and
   # the passive coefficient

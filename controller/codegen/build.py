@@ -17,12 +17,9 @@ import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from controller.codegen.emitter import DAQP_DIR, EST_SOURCES, SOURCES
+from controller.codegen.emitter import DAQP_CFLAGS, DAQP_DIR, EST_SOURCES, SOURCES
 
 CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-fstack-usage")
-# DAQP's own sources (the DAQP path, emitter.DAQP_DIR): the Makefile's DAQP_CFLAGS.
-DAQP_CFLAGS = ("-std=c99", "-O2", "-fstack-usage", "-include", "tsc_daqp_arena.h",
-               "-Idaqp/include", "-I.")
 LIB_NAME = "libtsc.so"
 
 _FUNC_DEF = re.compile(r"^(?:static\s+)?(?:const\s+)?\w+\s+\**(\w+)\([^;]*?\)\s*\{", re.M | re.S)

@@ -27,6 +27,10 @@ SOURCES = ("tsc.c", "tsc_data.c", "tsc_daqp.c")
 # The DAQP path (export SOLVER_DAQP): its templates, and DAQP's own C library in daqp/.
 DAQP_TEMPLATE_FILES = ("tsc_daqp.h", "tsc_daqp.c", "tsc_daqp_arena.h")
 DAQP_DIR = "daqp"
+# DAQP's own sources are compiled with their own flags (build.py and the Makefile): no -Werror
+# on a library we do not edit, and its malloc/calloc/free forced onto the arena (-include).
+DAQP_CFLAGS = ("-std=c99", "-O2", "-fstack-usage", "-include", "tsc_daqp_arena.h",
+               f"-I{DAQP_DIR}/include", "-I.")
 EST_TEMPLATE_FILES = ("tsc_est.h", "tsc_est.c")
 EST_SOURCES = ("tsc_est.c", "tsc_est_data.c")
 EST_GENERATED_FILES = ("tsc_est_config.h", "tsc_est_data.h", "tsc_est_data.c")
@@ -56,11 +60,10 @@ clean:
 .PHONY: all clean
 """
 
-# The DAQP path's additions: DAQP's sources (their own flags: no -Werror on a library we do
-# not edit; its malloc/calloc/free forced onto the arena by -include tsc_daqp_arena.h).
-MAKEFILE_DAQP = """
-DAQP_CFLAGS ?= -std=c99 -O2 -fstack-usage -include tsc_daqp_arena.h -Idaqp/include -I.
-CFLAGS += -Idaqp/include
+# The DAQP path's additions to the Makefile (DAQP's sources with DAQP_CFLAGS).
+MAKEFILE_DAQP = f"""
+DAQP_CFLAGS ?= {" ".join(DAQP_CFLAGS)}
+CFLAGS += -I{DAQP_DIR}/include
 DAQP_OBJS = $(patsubst daqp/src/%.c,daqp_%.o,$(wildcard daqp/src/*.c))
 
 daqp_%.o: daqp/src/%.c tsc_daqp_arena.h

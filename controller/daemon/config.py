@@ -69,8 +69,7 @@ class ControllerSection:
 
     name: str = _f("mpc-daqp", kind="str",
                    doc="controller name of controller.registry (default mpc-daqp: the exact DAQP "
-                       "path, measured 0.52x the interior point's p50 per cycle at the same "
-                       "comfort; docs/control.md 'DAQP path')")
+                       "path, chosen by measurement: docs/control.md 'DAQP path')")
     params: str | None = _f(None, kind="str", nullable=True,
                             doc="truck parameter YAML of the real truck (null: loaded truck); "
                                 "gives the passivity region and the passive coefficient")

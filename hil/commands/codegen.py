@@ -24,8 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="truck parameter YAML for the damper region (default: the loaded truck)")
     p.add_argument("--solver", default="daqp", choices=("daqp", "ipm"),
                    help="daqp (default: exact, warm-started DAQP with the interior point as its "
-                        "fallback; measured 0.45x the interior point's p50 per cycle) or ipm "
-                        "(the interior point alone)")
+                        "fallback; docs/embedded-c.md) or ipm (the interior point alone, no "
+                        "third-party code)")
     p.add_argument("--preset", default="tuned", choices=("tuned", "thesis"),
                    help="MPC settings preset (controller/mpc/formulation.py PRESETS)")
     p.add_argument("--float-tables", action="store_true",
