@@ -122,13 +122,21 @@ CONTROLLERS: dict[str, Factory] = {
 }
 
 
-def make_controller(name: str, params: TruckParams, design_params: Any = None) -> Controller:
+# The controllers that predict over the actuation delay (the MPC family: option 'tau_c').
+DELAY_DESIGNED = frozenset(n for n in CONTROLLERS if n.startswith("mpc"))
+
+
+def make_controller(name: str, params: TruckParams, design_params: Any = None,
+                    tau_c: float | None = None) -> Controller:
     """Build the controller registered under ``name``.
 
     Args:
         name: a key of CONTROLLERS (ValueError lists the known names).
         params: the truck (plant) parameter set.
         design_params: what the controller designs from (module docstring), or None.
+        tau_c: s, the actuation delay of the loop it runs in (the daemon's
+            timing.actuation_delay): a DELAY_DESIGNED controller predicts over it; None: its
+            preset's (dbc/timing.py). Others ignore it.
 
     Returns:
         The controller (TypeError if the factory returned no Controller).
@@ -138,6 +146,9 @@ def make_controller(name: str, params: TruckParams, design_params: Any = None) -
     except KeyError:
         known = ", ".join(sorted(CONTROLLERS))
         raise ValueError(f"unknown controller {name!r} (known: {known})") from None
+    if tau_c is not None and name in DELAY_DESIGNED:
+        design_params = ({**design_params, "tau_c": tau_c} if isinstance(design_params, dict)
+                         else {"design_params": design_params, "tau_c": tau_c})
     ctrl = factory(params, design_params)
     if not isinstance(ctrl, Controller):
         raise TypeError(f"factory for {name!r} returned {type(ctrl).__name__}, not a Controller")

@@ -14,11 +14,12 @@ from pathlib import Path
 
 import cantools
 
+from dbc.timing import ACTUATION_DELAY, CYCLE  # noqa: F401 - the wire's timing, re-exported
+
 DEFAULT_DBC = Path(__file__).with_name("truck_suspension.dbc")
 
 BITRATE = 500_000  # bit/s, classic CAN (J1939-14 rate)
 DLC = 8  # every frame of this DBC is 8 bytes
-CYCLE = 0.005  # s, the 200 Hz loop
 
 # J1939 source addresses (preferred addresses of SAE J1939 Table B2 / the public SA tables).
 SA_CONTROLLER = 0x2F  # 47 "Suspension - System Controller #1": the MPC daemon

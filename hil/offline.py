@@ -23,6 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from controller.base import Controller, actuator_of
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from plant.excitation import Excitation
 from plant.params import TruckParams
 from plant.preview import PreviewParams, PreviewSensor, sensor_for
@@ -57,8 +58,8 @@ def _steps(value: float, dt: float, what: str) -> int:
 
 
 def run_closed_loop(params: TruckParams, excitation: Excitation, controller: Controller | None,
-                    *, dampers: str | None = None, dt_ctrl: float = 0.005,
-                    tau_c: float = 0.005, seed: int | None = None,
+                    *, dampers: str | None = None, dt_ctrl: float = CYCLE,
+                    tau_c: float = ACTUATION_DELAY, seed: int | None = None,
                     state_source: StateSource | None = None,
                     preview: PreviewSensor | PreviewParams | None = None) -> Trajectory:
     """Simulate one load case with ``controller`` in the loop and return the Trajectory.

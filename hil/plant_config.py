@@ -24,7 +24,7 @@ class NodeConfig:
 
     clock: str = "realtime"  # "realtime" | "lockstep"
     period: float = dbm.CYCLE  # Ts, state period
-    tau_c: float = dbm.CYCLE  # actuation delay: command n applied at t_n + tau_c (Eq. 3.1)
+    tau_c: float = dbm.ACTUATION_DELAY  # actuation delay: command n acts from t_n + tau_c
     command_timeout_cycles: int = 2  # missed actuation instants before the fail-safe law
     status_period: float | None = None  # DamperStatus cadence (None: the DBC's cycle, 50 ms)
     start_delay: float = 0.05  # realtime: wall time between start and t = 0

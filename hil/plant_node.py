@@ -4,7 +4,8 @@ Every control period Ts (5 ms) the node samples the plant's 22-state measurement
 the five TruckState frames (sequence n, E2E counter n mod 15), and acts as the damper ECU for
 the DamperCommand frames it receives. Actuation is **time-triggered** (thesis Eq. 3.1, Fig. 3.1,
 and the daemon's ``timing.actuation_delay``): the command answering state n is applied at the
-actuation instant A_n = t_n + tau_c (default tau_c = Ts = 5 ms) and held (zero order) until the
+actuation instant A_n = t_n + tau_c (default dbc/timing.py's 2.5 ms, between two state
+instants; Ts = 5 ms is the thesis's) and held (zero order) until the
 next one, exactly as :func:`hil.offline.run_closed_loop` does. The damper model (lag, Algorithm-1
 saturation at the current velocity) is inside the plant, so the bus path and the offline loop
 drive the same actuator.
@@ -150,10 +151,14 @@ class PlantNode:
         if self.n_ctrl < 1:
             raise NodeConfigError(f"period {cfg.period:g} s is shorter than the plant's sample "
                                   f"time {dt:g} s")
-        if self.n_delay % self.n_ctrl:
-            raise NodeConfigError(f"tau_c = {cfg.tau_c:g} s must be a whole number of periods "
-                                  f"({cfg.period:g} s): actuation instants are control instants")
-        self.delay_cycles = self.n_delay // self.n_ctrl
+        # A_n = t_n + tau_c = t_{n + delay_cycles} + delay_rem samples: on a state instant
+        # (delay_rem 0) or between two, where it must be an integration point of the plant
+        self.delay_cycles, self.delay_rem = divmod(self.n_delay, self.n_ctrl)
+        if self.delay_rem % 2:
+            raise NodeConfigError(f"tau_c = {cfg.tau_c:g} s must be a whole number of the "
+                                  f"plant's RK4 steps ({2 * dt:g} s): actuation instants are "
+                                  f"integration points")
+        self._waited_between = 0.0  # wall s waited at actuation instants since the last state
         st_period = (cfg.status_period if cfg.status_period is not None else
                      self.codec.layouts[dbm.DAMPER_STATUS_MESSAGE].cycle_time)
         self.status_every = max(1, int(round(st_period / cfg.period)))
@@ -346,17 +351,38 @@ class PlantNode:
         realtime = self.cfg.clock == "realtime"
         due, waited = self._await_instant(t_sim) if realtime else (0.0, 0.0)
         m = n - self.delay_cycles  # the state whose command is due at this instant
-        if m >= 0:
+        if m >= 0 and not self.delay_rem:
             if not realtime:
                 waited += self._await_answer(m, send)
             self._actuate(m, t_sim, s)
+        waited += self._waited_between
+        self._waited_between = 0.0
         if send:
             waited += self._send_cycle(n, k, s, t_sim, due)
         if n % self.status_every == 0:
             self._status(s)
         if send and realtime and self.cfg.answer_wait:
-            waited += self._yield_to_controller(n)
+            waited += self._yield_to_controller(n, due)
         self.clock.account(waited)
+
+    def on_actuation(self, m: int, t_sim: float, s: np.ndarray, send: bool = True) -> None:
+        """Actuation instant A_m between two state instants (tau_c not a whole number of
+        periods): wait for it (realtime: the wall clock; lockstep: the answer to state m,
+        unless ``send`` is False: no more states go out) and actuate the command due."""
+        if self.cfg.clock == "realtime":
+            waited = self._await_instant(t_sim)[1]
+        else:
+            waited = self._await_answer(m, send)
+        self._actuate(m, t_sim, s)
+        self._waited_between += waited
+
+    def actuation_between(self, k: int) -> int | None:
+        """The offset in control periods of the state whose command is due at integration
+        point ``k`` (samples since a state instant grid's origin) when that is an actuation
+        instant between state instants: k // n_ctrl - delay_cycles; None otherwise."""
+        if not self.delay_rem or k % self.n_ctrl != self.delay_rem:
+            return None
+        return k // self.n_ctrl - self.delay_cycles
 
     def _await_instant(self, t_sim: float) -> tuple[float, float]:
         """Realtime: sleep until the instant (hil/plant_clock.py), then take what the kernel
@@ -400,15 +426,20 @@ class PlantNode:
             self._send_preview(t_sim)
         return waited
 
-    def _yield_to_controller(self, n: int) -> float:
+    def _yield_to_controller(self, n: int, due: float) -> float:
         """Realtime, ``answer_wait``: receive until state n is answered (or answer_wait
         passed) before integrating on, so a node above the controller's priority does not
         preempt it in the middle of its cycle (the commands are matched now instead of at the
-        next instant: same records, same actuation instants). Returns the wall s waited."""
+        next instant: same records, same actuation instants). Never past A_n when it comes
+        before the next state (``due``: state n's wall deadline, monotonic s): a command that
+        arrives after its instant is late, not on time. Returns the wall s waited."""
         wait = self.cfg.answer_wait
         assert wait is not None
         t_w = time.monotonic()
-        self._receive_until_answered(n, t_w + wait, None)
+        end = t_w + wait
+        if not self.delay_cycles:
+            end = min(end, due + self.n_delay * self.exc.dt)
+        self._receive_until_answered(n, end, None)
         return time.monotonic() - t_w
 
     # -- the run ----------------------------------------------------------------------------
@@ -442,6 +473,9 @@ class PlantNode:
             nonlocal stopped
             if self.sensors_mode:
                 self.on_sample(k, s)
+            m = self.actuation_between(k)
+            if m is not None and m >= 0:
+                self.on_actuation(m, float(t_grid[k]), s, send=not stopped)
             if k % n_ctrl or stopped:
                 return False
             if self.stop.is_set():

@@ -13,7 +13,7 @@ import contextlib
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import can
@@ -158,6 +158,12 @@ ANSWER_WAIT_S = 0.003  # s the demo's plant node waits for a state's answer (Nod
 # emulated truck keeps real time first
 RECORDER_RT_PRIORITY = RECORDER_PRIORITY
 PLANT_RT_PRIORITY = PLANT_PRIORITY
+# The real-time in-process rig's loop timing: the thesis's (tau_c = Ts, deadline 4 ms), not the
+# wire's default (dbc/timing.py: 2.5 ms, deadline 2 ms). Plant node, daemon loop and recorder
+# share one process and its GIL, so the daemon's own latency is that of three threads, which
+# can exceed the default's 1.5 ms send time (measured: docs/hil.md). The daemon designs its MPC
+# for this delay.
+SHARED_PROCESS_TIMING = {"actuation_delay": 0.005, "deadline": 0.004}
 
 
 def _rig_overrides(clock: str, daemon_overrides: dict[str, dict] | None,
@@ -168,11 +174,14 @@ def _rig_overrides(clock: str, daemon_overrides: dict[str, dict] | None,
     if clock == "realtime":
         # Plant node, daemon loop and recorder share one process and its GIL here, so the loop
         # can pick a state up several ms late on a loaded machine. Answer states up to 45 ms
-        # old (as the soak does; + the 4 ms deadline stays below ALIAS_CYCLES periods, where
+        # old (as the soak does; + the 2 ms deadline stays below ALIAS_CYCLES periods, where
         # the 4-bit state_seq would alias): the damper ECU applies a late answer at its next
         # instant or holds, instead of the daemon leaving the cycle unanswered
         # (timing.max_state_age).
-        overrides.setdefault("timing", {}).setdefault("max_state_age", 0.045)
+        timing = overrides.setdefault("timing", {})
+        timing.setdefault("max_state_age", 0.045)
+        for key, value in SHARED_PROCESS_TIMING.items():
+            timing.setdefault(key, value)
     if clock == "lockstep":
         # Simulated time runs faster than the wall clock: the daemon's arrival-interval checks
         # see states closer together than Ts, which they accept; its lateness check is relaxed
@@ -218,6 +227,8 @@ def run_rig(params, excitation, *, interface: str = "virtual", channel: str | No
     cfg = node_config or NodeConfig(clock=clock)
     rt: dict[str, Any] = {"asked": bool(realtime and clock == "realtime")}
     overrides = _rig_overrides(clock, daemon_overrides, rt["asked"])
+    if "actuation_delay" in overrides.get("timing", {}):  # the plant applies at the same delay
+        cfg = replace(cfg, tau_c=overrides["timing"]["actuation_delay"])
     daemon = DaemonThread(interface, channel, controller, params_path, overrides)
     # the soak's recorder, frames kept in memory; real time: FIFO below the daemon (it shares
     # the GIL with plant and daemon, so ordinary load must not preempt it while it holds it)

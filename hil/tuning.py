@@ -11,7 +11,7 @@ Rule (docs/baselines.md, "How the baselines were tuned"):
   truck. If no candidate of a grid is feasible, the one with the smallest front tyre-force
   excess wins (and is reported as infeasible);
 * search: a fixed grid of each controller's main gain(s), the same number of plant runs per
-  candidate, the same plant, damper, delay (tau_c = 5 ms) and controller period (5 ms).
+  candidate, the same plant, damper, delay (tau_c, dbc/timing.py) and controller period (5 ms).
 
 Pure evaluation and selection functions; ``python -m hil.tuning`` runs the grids and prints
 one JSON record per controller (progress on stderr). Tuning never runs in the tests.
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from controller.base import Controller
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from hil.metrics import compute_metrics
 from hil.offline import PLANT_DT, run_closed_loop
 from plant.params import TruckParams, load_params
@@ -40,8 +41,8 @@ from plant.scenarios import build_scenario
 
 TUNING_SEEDS = (1, 2)
 TUNING_DURATION = 20.0  # s after t_start
-DT_CTRL = 0.005
-TAU_C = 0.005
+DT_CTRL = CYCLE
+TAU_C = ACTUATION_DELAY
 
 
 def _builders() -> dict[str, Callable[..., Controller]]:

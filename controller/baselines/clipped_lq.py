@@ -38,15 +38,16 @@ import scipy.linalg
 from controller.baselines.common import BaselineBase, options_from
 from controller.design_model import DesignModel
 from controller.mpc.settings import Weights
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from plant.params import TruckParams
 from plant.state import Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): input-weight scale rho and Q_zc_ddot (Table B.1: 18).
-CLIPPED_LQ_RHO = 0.85
+CLIPPED_LQ_RHO = 1.0
 CLIPPED_LQ_Q_ZACC = 4.0
 CLIPPED_LQ_DAMPER_LAG = True
-TS = 0.005  # s, Appendix B
-TAU_C = 0.005  # s, Appendix B
+TS = CYCLE  # s, Appendix B
+TAU_C = ACTUATION_DELAY  # s, the wire's (dbc/timing.py)
 
 
 def design_system(model: DesignModel, lag_tau: float | None = None

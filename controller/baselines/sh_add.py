@@ -27,11 +27,12 @@ from __future__ import annotations
 import numpy as np
 
 from controller.baselines.common import BaselineBase, options_from
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from plant.params import TruckParams
 from plant.state import DEFL_RATE, Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): crossover alpha (rad/s) and c_high (N*s/m).
-SH_ADD_ALPHA = 2 * np.pi * 2.0
+SH_ADD_ALPHA = 2 * np.pi * 3.0
 SH_ADD_C_HIGH: float | None = None  # None: the damper region's c_max
 SH_ADD_ACC_SOURCE = "model-lag"
 ACC_SOURCES = ("model", "model-lag", "difference")
@@ -61,7 +62,7 @@ class ShAddController(BaselineBase):
     def __init__(self, params: TruckParams, design: TruckParams | None = None, *,
                  alpha: float | None = None, c_high: float | None = None,
                  c_low: float | None = None, acc_source: str | None = None,
-                 dt_ctrl: float = 0.005, tau_c: float = 0.005) -> None:
+                 dt_ctrl: float = CYCLE, tau_c: float = ACTUATION_DELAY) -> None:
         super().__init__(params, design)
         self.alpha = SH_ADD_ALPHA if alpha is None else float(alpha)
         c_high = SH_ADD_C_HIGH if c_high is None else c_high

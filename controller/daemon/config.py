@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from dbc.sequence import ALIAS_CYCLES
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from plant.params.yaml_file import read_yaml
 
 # Controllers whose solve either releases the GIL (mpc-c, mpc-daqp-c: one ctypes call into the
@@ -75,7 +76,7 @@ class ControllerSection:
                                 "gives the passivity region and the passive coefficient")
     design_params: str | None = _f(None, kind="str", nullable=True,
                                    doc="controller design parameter YAML (null: = params)")
-    time_budget: float = _f(0.0025, kind="float", lo=1e-5, hi=0.1,
+    time_budget: float = _f(0.001, kind="float", lo=1e-5, hi=0.1,
                             doc="s, solver budget set on anytime controllers (time_budget_s)")
     executor: str = _f("process", kind="str", choices=("process", "thread", "inline", "auto"),
                        doc="where the controller runs: process (own solver process; measured "
@@ -96,12 +97,12 @@ class ControllerSection:
 class TimingConfig:
     """Section ``timing``: cycle, deadline and solver supervision (times in s)."""
 
-    period: float = _f(0.005, kind="float", lo=1e-4, hi=1.0, doc="s, state period Ts")
-    deadline: float = _f(0.004, kind="float", lo=1e-4, hi=1.0,
+    period: float = _f(CYCLE, kind="float", lo=1e-4, hi=1.0, doc="s, state period Ts")
+    deadline: float = _f(0.002, kind="float", lo=1e-4, hi=1.0,
                          doc="s after the state's arrival by which the command is on the bus")
     deadline_margin: float = _f(0.0005, kind="float", lo=0.0, hi=0.01,
                                 doc="s before the deadline at which the fallback is sent")
-    actuation_delay: float = _f(0.005, kind="float", lo=0.0, hi=1.0,
+    actuation_delay: float = _f(ACTUATION_DELAY, kind="float", lo=0.0, hi=1.0,
                                 doc="s, tau_c: the plant applies command n at t_n + tau_c")
     worker_start_timeout: float = _f(120.0, kind="float", lo=0.1, hi=3600.0,
                                      doc="s to wait for the solver process to be ready")
@@ -443,7 +444,7 @@ def _cross_check(cfg: DaemonConfig) -> None:
 
 def _check_sensors(cfg: DaemonConfig) -> None:
     """estimation.sensors must load, and its frame period be the control period (one reading
-    frame per cycle); the actuation delay a whole number of periods (the estimator's input)."""
+    frame per cycle)."""
     from plant.params import ParamsError
     from plant.sensors.params import load_sensors
 
@@ -455,10 +456,6 @@ def _check_sensors(cfg: DaemonConfig) -> None:
     if abs(sp.frame_period - t.period) > 1e-9:
         raise ConfigError(f"{s}: estimation.sensors {sp.source_file}: frame_period "
                           f"{sp.frame_period:g} s must equal timing.period {t.period:g} s")
-    lag = t.actuation_delay / t.period
-    if abs(lag - round(lag)) > 1e-6:
-        raise ConfigError(f"{s}: timing.actuation_delay ({t.actuation_delay:g} s) must be a "
-                          f"whole number of timing.period for estimation.estimator kalman")
 
 
 def _check_offline_only(source: str, name: str) -> None:

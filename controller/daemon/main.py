@@ -92,6 +92,7 @@ def worker_spec(cfg):
                       sched_priority=(solver_priority(cfg.realtime.priority)
                                       if cfg.realtime.sched_fifo else None),
                       busy_poll=cfg.realtime.busy_poll, period=cfg.timing.period,
+                      actuation_delay=cfg.timing.actuation_delay,
                       start_method=cfg.controller.worker_start)
 
 

@@ -28,10 +28,12 @@ counter to have wrapped (:func:`bridge_gap`), cannot be bridged: the estimate th
 for ``settle_cycles`` as after a sensor fault. docs/estimation.md has the measurements.
 
 The estimator's input is the force acting over the last cycle: the damper ECU applies
-command n at t_n + tau_c (timing.actuation_delay), so at cycle k it is the command that
-answered cycle k - 1 - tau_c / Ts. The loop reports every state-answering command it sent
-(:meth:`SensorWire.commanded`); where none was sent, or the ECU was asked to use its own
-fail-safe law, the estimator takes that law (-c_fs v at the estimated velocity).
+command n at t_n + tau_c (timing.actuation_delay), tau_c / Ts = q + f (q whole, 0 <= f < 1),
+so over [t_{k-1}, t_k) the command that answered cycle k - 1 - q acts for the share 1 - f and
+the one before it for the share f; the estimator gets their time-weighted mean (its input
+is held over the cycle, first-order exact in Ts). The loop reports every state-answering
+command it sent (:meth:`SensorWire.commanded`); where none was sent, or the ECU was asked to
+use its own fail-safe law, the estimator takes that law (-c_fs v at the estimated velocity).
 """
 
 from __future__ import annotations
@@ -83,15 +85,14 @@ class SensorWire(DbcWire):
             controller.params).
         sensors: the sensor set; its frame period must be ``period``.
         period: s, the control period (timing.period).
-        actuation_delay: s, tau_c, a whole number of periods.
+        actuation_delay: s, tau_c.
         monitor: the sensor monitor's thresholds (default MonitorSettings()).
         settle_cycles: cycles the estimate is not trusted after a sensor fault or a gap.
         clocked: the bus time is real time (False in lockstep: a silence then says nothing
             about lost cycles, :func:`bridge_gap`).
 
     Raises:
-        ValueError: the frame period is not ``period``, the delay not a whole number of
-            periods, or settle_cycles < 0.
+        ValueError: the frame period is not ``period``, or settle_cycles < 0.
     """
 
     def __init__(self, params: TruckParams, sensors: SensorParams, *, period: float,
@@ -104,10 +105,10 @@ class SensorWire(DbcWire):
         if abs(sensors.frame_period - period) > 1e-9:
             raise ValueError(f"sensor set {sensors.name!r}: frame_period "
                              f"{sensors.frame_period:g} s must equal timing.period {period:g} s")
-        lag = actuation_delay / period
-        if abs(lag - round(lag)) > 1e-6:
-            raise ValueError(f"timing.actuation_delay {actuation_delay:g} s must be a whole "
-                             f"number of periods ({period:g} s) for the estimator")
+        whole, frac = divmod(actuation_delay / period, 1.0)
+        if frac > 1.0 - 1e-6:  # a whole number of periods, rounded down
+            whole, frac = whole + 1.0, 0.0
+        frac = 0.0 if frac < 1e-6 else frac
         self.sx = SensorAssembler(self.codec)
         self._input = self.sx
         self.estimator, self.sensor_model = make_estimator(params, sensors)
@@ -115,7 +116,10 @@ class SensorWire(DbcWire):
         self._speed_name = self._dbm.SPEED_MESSAGE
         self._input_messages = (*self._dbm.SENSOR_MESSAGES, self._speed_name)
         self._input_names = frozenset(self._input_messages)
-        self._back = 1 + int(round(lag))  # cycles from the answered state to the acting one
+        self._back = 1 + int(whole)  # cycles from the answered state to the acting one
+        self._frac = frac  # share of the cycle the command before it still acts
+        self._u_old = np.zeros(4)
+        self._u_mix = np.zeros(4)
         self._c_fs = params.dampers.failsafe_coefficient
         n = self.seq_modulus
         self._sent = np.zeros((n, 4))  # forces of the command answering seq s
@@ -187,12 +191,25 @@ class SensorWire(DbcWire):
         return True
 
     def _acting(self, s: int) -> np.ndarray:
-        """(4,) N acting over the last cycle, for the cycle with wire seq ``s``."""
-        a = (s - self._back) % self.seq_modulus
-        if self._sent_at[a] >= 0 and self._sent_at[a] == self._cycles - self._back:
+        """(4,) N acting over the last cycle, for the cycle with wire seq ``s``: the mean of
+        the two commands acting in it by their shares (module docstring)."""
+        u = self._sent_force(s, self._back, self._u)
+        if not self._frac:
+            return u
+        old = self._sent_force(s, self._back + 1, self._u_old)
+        np.multiply(u, 1.0 - self._frac, out=self._u_mix)
+        np.multiply(old, self._frac, out=self._u_old)
+        self._u_mix += self._u_old
+        return self._u_mix
+
+    def _sent_force(self, s: int, back: int, out: np.ndarray) -> np.ndarray:
+        """(4,) N of the command that answered the cycle ``back`` before seq ``s``; the
+        fail-safe law at the estimated velocity (into ``out``) where none was sent."""
+        a = (s - back) % self.seq_modulus
+        if self._sent_at[a] >= 0 and self._sent_at[a] == self._cycles - back:
             return self._sent[a]
-        np.multiply(self.estimator.x[DEFL_RATE], -self._c_fs, out=self._u)
-        return self._u
+        np.multiply(self.estimator.x[DEFL_RATE], -self._c_fs, out=out)
+        return out
 
     def _step(self, s: int, readings: np.ndarray) -> np.ndarray:
         """One estimator step for the cycle with wire seq ``s`` (readings NaN: lost)."""

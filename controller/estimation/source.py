@@ -62,13 +62,12 @@ class EstimatedStateSource:
             n_ctrl, n_delay: control period and actuation delay in excitation samples.
 
         Raises:
-            ValueError: the control period is not the filter's dt, or the delay not a whole
-                number of control periods.
+            ValueError: the control period is not the filter's dt.
         """
         dt_ctrl = n_ctrl * excitation.dt
-        if abs(dt_ctrl - self.kalman_design.dt) > 1e-9 or n_delay % n_ctrl:
+        if abs(dt_ctrl - self.kalman_design.dt) > 1e-9:
             raise ValueError(f"estimated states need dt_ctrl = {self.kalman_design.dt:g} s (got "
-                             f"{dt_ctrl:g}) and tau_c a whole number of control periods")
+                             f"{dt_ctrl:g})")
         self.plant = plant
         self.rows = plant.excitation_rows(excitation)
         self.signal_rows = SignalRows.build(plant)
@@ -100,7 +99,7 @@ class EstimatedStateSource:
             The Measurement the controller gets: x the (22,) estimate, speed the reading, m/s.
         """
         y = self.stream.read()
-        u = self._acting_command(k - self.n_ctrl)
+        u = self._acting_over(k - self.n_ctrl)
         x_hat = self.estimator.update(y, u).copy()
         self.log_t.append(meas.t)
         self.log_true.append(meas.x.copy())
@@ -127,6 +126,21 @@ class EstimatedStateSource:
                 "estimate_seed": np.asarray(self.seed)}
 
     # -- internals -----------------------------------------------------------------------------
+    def _acting_over(self, k0: int) -> np.ndarray:
+        """Mean force (N) over [t_k0, t_k0 + Ts): the commands acting in it weighted by how
+        long each acts (a delay inside the period splits the cycle between two; the filter's
+        input is held over the cycle, so the mean is its first-order exact value)."""
+        end = k0 + self.n_ctrl
+        u = self._acting_command(k0)
+        if not self._acting or self._acting[0][0] >= end:
+            return u
+        acc, t = np.zeros(4), k0
+        while self._acting and self._acting[0][0] < end:
+            t1 = self._acting[0][0]
+            acc += (t1 - t) * u
+            u, t = self._acting_command(t1), t1
+        return (acc + (end - t) * u) / self.n_ctrl
+
     def _acting_command(self, k: int) -> np.ndarray:
         """Command acting over [t_k, t_k + Ts) (N); fail-safe law at the estimated velocity."""
         while self._acting and self._acting[0][0] <= k:

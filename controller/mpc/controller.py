@@ -14,7 +14,7 @@ from the truck's own damper parameters.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -227,24 +227,27 @@ def make_mpc(params: TruckParams, design=None, solver: str = "ipm") -> MpcContro
         design: None (design model from the loaded truck), a TruckParams
             (``--design-params FILE``), or a dict with optional keys 'design_params'
             (TruckParams), 'preset' (a key of PRESETS, default 'tuned'), 'settings'
-            (MpcSettings, overrides the preset), 'time_budget_s' (s), 'preview'
-            (PREVIEW_KINDS) with 'road_estimate' (ROAD_ESTIMATES, attach_preview).
+            (MpcSettings, overrides the preset), 'tau_c' (s, the actuation delay to design
+            for, overrides the settings'), 'time_budget_s' (s), 'preview' (PREVIEW_KINDS) with
+            'road_estimate' (ROAD_ESTIMATES, attach_preview).
         solver: 'ipm', 'osqp' or 'daqp'.
     """
     if design is None or isinstance(design, TruckParams):
         return MpcController(params, design, solver=solver)
     if isinstance(design, dict):
         unknown = set(design) - {"design_params", "settings", "time_budget_s", "preset",
-                                 "preview", "road_estimate"}
+                                 "preview", "road_estimate", "tau_c"}
         if unknown:
             raise ValueError(f"mpc design options: unknown key(s) {', '.join(sorted(unknown))}")
         preset = design.get("preset", "tuned")
         if preset not in PRESETS:
             raise ValueError(f"mpc design options: preset must be one of "
                              f"{', '.join(PRESETS)}, got {preset!r}")
+        settings = design.get("settings") or PRESETS[preset]
+        if design.get("tau_c") is not None:
+            settings = replace(settings, tau_c=float(design["tau_c"]))
         ctrl = MpcController(params, design.get("design_params"), solver=solver,
-                             settings=design.get("settings") or PRESETS[preset],
-                             time_budget_s=design.get("time_budget_s"))
+                             settings=settings, time_budget_s=design.get("time_budget_s"))
         if design.get("preview") is not None:
             attach_preview(ctrl, design["preview"], design.get("road_estimate"))
         return ctrl

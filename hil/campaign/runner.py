@@ -36,11 +36,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from hil.campaign.spec import MPC_DEFAULT_PRESET, MPC_FAMILY, PASSIVE, ParamsFile, RunSpec
 from hil.campaign.table import flatten_metrics
 
-DT_CTRL = 0.005  # s, controller period (thesis Ts)
-TAU_C = 0.005  # s, computational delay (thesis tau_c = Ts)
+DT_CTRL = CYCLE  # s, controller period (thesis Ts)
+TAU_C = ACTUATION_DELAY  # s, tau_c: the wire's actuation delay (dbc/timing.py)
 
 
 class RunInputError(ValueError):

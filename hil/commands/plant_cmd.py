@@ -30,6 +30,7 @@ import signal
 import sys
 
 from controller.realtime import PLANT_PRIORITY
+from dbc.timing import ACTUATION_DELAY
 from hil.plant_config import CLOCKS, NodeConfig
 
 
@@ -168,9 +169,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "times in simulated s) applied to the readings before encoding")
     p.add_argument("--command-timeout-cycles", type=int, default=2,
                    help="missed actuation instants before the fail-safe law (default 2)")
-    p.add_argument("--tau-c", type=float, default=0.005,
-                   help="actuation delay tau_c, s (default 0.005 = Ts, as the daemon's "
-                        "timing.actuation_delay)")
+    p.add_argument("--tau-c", type=float, default=ACTUATION_DELAY,
+                   help=f"actuation delay tau_c, s (default {ACTUATION_DELAY:g}, as the daemon's "
+                        f"timing.actuation_delay; dbc/timing.py)")
     p.add_argument("--skip-late-ms", type=float, default=None,
                    help="realtime: do not send a state already this many ms late (default: "
                         "send every state, however late)")

@@ -51,11 +51,16 @@ def _config(args: argparse.Namespace):
         plant_answer_wait=(args.plant_answer_wait_ms / 1e3 if args.plant_answer_wait_ms > 0
                            else None),
         command_timeout_cycles=args.command_timeout_cycles,
+        actuation_delay=args.actuation_delay, deadline=args.deadline,
         slip_after=None if args.slip_after_ms < 0 else args.slip_after_ms / 1e3,
         max_slip_fraction=args.max_slip_percent / 100.0,
         kill_solver_every=(S.parse_duration(args.kill_solver_every)
                            if args.kill_solver_every else None),
         estimator=args.estimator)
+    if args.config and (args.actuation_delay is not None or args.deadline is not None):
+        raise S.SoakError("--actuation-delay / --deadline set the daemon's timing when the soak "
+                          "writes its config; with --config give them there (timing section) "
+                          "and --actuation-delay for the plant only is not supported")
     if cfg.memory_limit_mb <= 0:
         raise S.SoakError(f"--memory-limit-mb must be positive, got {cfg.memory_limit_mb}")
     if cfg.kill_solver_every is not None:
@@ -141,6 +146,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "integrating on (yields the CPU to the controller; default 3, 0 = no)")
     p.add_argument("--command-timeout-cycles", type=int, default=2,
                    help="damper ECU command timeout (cycles)")
+    p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
+                   help="s, the loop's actuation delay tau_c: the plant applies command n at "
+                        "t_n + S, the daemon's timing.actuation_delay (its MPC is designed for "
+                        "it); default the daemon's (dbc/timing.py, 0.0025)")
+    p.add_argument("--deadline", type=float, default=None, metavar="S",
+                   help="s, the daemon's timing.deadline (below --actuation-delay); default "
+                        "the daemon's (0.002)")
     p.add_argument("--slip-after-ms", type=float, default=5.0,
                    help="the plant re-bases its clock on an instant later than this (default 5 "
                         "ms = one period; -1: never, catch up in a burst)")

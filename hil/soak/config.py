@@ -64,6 +64,10 @@ class SoakConfig:
     plant_answer_wait: float | None = PLANT_ANSWER_WAIT_S  # s: the plant yields this long for
     # each state's answer before integrating on (None: it does not wait)
     command_timeout_cycles: int = 2
+    # s: the loop's actuation delay (plant tau_c and the daemon's timing.actuation_delay, which
+    # its MPC is designed for) and the daemon's deadline; None: the defaults (dbc/timing.py)
+    actuation_delay: float | None = None
+    deadline: float | None = None
     slip_after: float | None = SLIP_AFTER_S  # s (None: never re-base; catch up in a burst)
     max_slip_fraction: float = MAX_SLIP_FRACTION
     kill_solver_every: float | None = None  # s: SIGKILL the daemon's solver process this often

@@ -202,6 +202,9 @@ class _SoakLoop:
         node = self.node
         if self.sensors:
             node.on_sample(k, s)
+        m = node.actuation_between(k)
+        if m is not None and self.n0 + m >= 0:
+            node.on_actuation(self.n0 + m, self.t_off + float(self.t_grid[k]), s)
         if k % self.n_ctrl:
             return
         n = self.n0 + k // self.n_ctrl

@@ -10,6 +10,7 @@ import os
 import signal
 import threading
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,7 +28,8 @@ def run_plant(interface: str, channel: str, duration: float, params_path: str | 
               slip_after: float | None = SLIP_AFTER_S,
               min_gap: float | None = MIN_STATE_GAP_S,
               answer_wait: float | None = None, outputs: str = "state",
-              sensor_faults: Sequence[Fault] = ()) -> dict[str, Any]:
+              sensor_faults: Sequence[Fault] = (), tau_c: float | None = None
+              ) -> dict[str, Any]:
     """The plant node of a soak on ``interface:channel`` for ``duration`` s (real time).
     ``outputs="sensors"``: the sensor frames instead of the states (noise and biases from
     ``seed``, the road's seed), with the sensor faults of the schedule (hil/faults.py)."""
@@ -45,13 +47,13 @@ def run_plant(interface: str, channel: str, duration: float, params_path: str | 
         try_sched_fifo(rt_priority, "soak plant")
     bus = open_node_bus(interface, channel, PLANT_RECEIVE_IDS)
     raise_receive_buffer(bus)
+    cfg = NodeConfig(clock="realtime", command_timeout_cycles=timeout_cycles,
+                     skip_state_after=skip_after, slip_after=slip_after, min_state_gap=min_gap,
+                     answer_wait=answer_wait, outputs=outputs, sensor_seed=seed)
+    if tau_c is not None:
+        cfg = replace(cfg, tau_c=tau_c)
     try:
-        node = SoakPlant(params, segs[0], bus,
-                         NodeConfig(clock="realtime", command_timeout_cycles=timeout_cycles,
-                                    skip_state_after=skip_after, slip_after=slip_after,
-                                    min_state_gap=min_gap, answer_wait=answer_wait,
-                                    outputs=outputs, sensor_seed=seed),
-                         stop=stop, sensor_faults=sensor_faults)
+        node = SoakPlant(params, segs[0], bus, cfg, stop=stop, sensor_faults=sensor_faults)
         # warm the numerical path once before real time (numpy lazy imports, caches)
         node.plant.simulate(segs[0].__class__(name="warm", dt=segs[0].dt, t=segs[0].t[:41],
                                               road=segs[0].road[:41],
@@ -85,6 +87,8 @@ def plant_main(argv: list[str]) -> int:
     p.add_argument("--rt-priority", type=int, default=0)
     p.add_argument("--slip-after", type=float, default=None,
                    help="s: an instant later than this re-bases the clock (default: never)")
+    p.add_argument("--tau-c", type=float, default=None,
+                   help="s: the actuation delay (default NodeConfig's, dbc/timing.py)")
     p.add_argument("--answer-wait", type=float, default=None,
                    help="s: after each state wait this long for its answer (default: no)")
     p.add_argument("--outputs", choices=("state", "sensors"), default="state",
@@ -106,6 +110,7 @@ def plant_main(argv: list[str]) -> int:
     out = run_plant(a.interface, a.channel, a.duration, a.params, a.segment, a.seed,
                     a.command_timeout_cycles, stop=stop, rt_priority=a.rt_priority,
                     slip_after=a.slip_after, answer_wait=a.answer_wait, outputs=a.outputs,
+                    tau_c=a.tau_c,
                     sensor_faults=sensor_faults,
                     ready=(lambda: Path(a.ready_file).touch()) if a.ready_file else None)
     Path(a.out).write_text(json.dumps(out, indent=1, default=float))

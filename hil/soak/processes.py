@@ -24,12 +24,21 @@ from hil.soak.probes import MemorySampler, SolverKiller
 
 # The daemon's config in a socketcan soak (unless --config is given): kernel acceptance filters
 # (not woken for DamperStatus), and states are answered up to 45 ms (9 cycles) after arrival
-# (older than the 4 ms deadline: at once, with the passive deadline-miss fallback) instead of
-# being skipped from 4 ms on: on a machine that stalls the rig for a few cycles (User-Mode
+# (older than the 2 ms deadline: at once, with the passive deadline-miss fallback) instead of
+# being skipped from 2 ms on: on a machine that stalls the rig for a few cycles (User-Mode
 # Linux on a shared host) every state is still answered, and 9 cycles + the deadline stay
 # below the ALIAS_CYCLES match window of the plant and the audit (dbc/sequence.py), beyond
 # which the 4-bit sequence aliases.
 DAEMON_SOCKETCAN_YAML = "bus:\n  filter_pgns: true\ntiming:\n  max_state_age: 0.045\n"
+
+
+def timing_yaml(cfg: SoakConfig) -> str:
+    """The ``timing`` keys the soak sets on the daemon (indented under the YAML's ``timing:``
+    that ends DAEMON_SOCKETCAN_YAML's section), '' for the defaults."""
+    keys = (("actuation_delay", cfg.actuation_delay), ("deadline", cfg.deadline))
+    return "".join(f"  {k}: {v!r}\n" for k, v in keys if v is not None)
+
+
 # glibc malloc: no heap trimming and no mmap for mid-sized arrays, so a process does not hand
 # pages back and fault them in again every cycle (a page fault is dear inside UML).
 MALLOC_ENV = {"MALLOC_TRIM_THRESHOLD_": str(512 << 20), "MALLOC_MMAP_THRESHOLD_": str(64 << 20),
@@ -141,10 +150,11 @@ class ProcessRig:
                            str(self.summaries["daemon"])]
         if cfg.daemon_config:
             argv += ["--config", cfg.daemon_config]
-        elif cfg.interface == "socketcan":
+        elif cfg.interface == "socketcan" or timing_yaml(cfg):
             # kernel acceptance filters: the daemon is not woken for DamperStatus frames
             dcfg = self.workdir / "daemon.yaml"
-            dcfg.write_text(DAEMON_SOCKETCAN_YAML)
+            base = DAEMON_SOCKETCAN_YAML if cfg.interface == "socketcan" else "timing:\n"
+            dcfg.write_text(base + timing_yaml(cfg))
             argv += ["--config", str(dcfg)]
         if cfg.rt:
             argv += ["--sched-fifo"]
@@ -206,6 +216,8 @@ class ProcessRig:
                 "--command-timeout-cycles", str(cfg.command_timeout_cycles)]
         if cfg.slip_after is not None:
             argv += ["--slip-after", str(cfg.slip_after)]
+        if cfg.actuation_delay is not None:
+            argv += ["--tau-c", str(cfg.actuation_delay)]
         if cfg.plant_answer_wait:
             argv += ["--answer-wait", str(cfg.plant_answer_wait)]
         if cfg.params:

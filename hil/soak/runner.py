@@ -153,8 +153,12 @@ def _judge(cfg: SoakConfig, rep: dict[str, Any], aud, resumed: ActiveAfter,
 
 def _daemon_overrides(cfg: SoakConfig) -> dict[str, dict]:
     """The in-process daemon's config sections: those of ``--config`` (timing, watchdog,
-    plausibility, safety, controller) and the estimator."""
-    overrides: dict[str, dict] = {}
+    plausibility, safety, controller), else the soak's timing (--actuation-delay, --deadline;
+    by default the in-process rig's, hil.rig.SHARED_PROCESS_TIMING: plant, daemon loop and
+    recorder share one GIL), and the estimator."""
+    from hil.rig import SHARED_PROCESS_TIMING
+
+    overrides: dict[str, dict] = {"timing": inprocess_timing(cfg, SHARED_PROCESS_TIMING)}
     if cfg.daemon_config:
         from controller.daemon.config import load_config
 
@@ -167,6 +171,14 @@ def _daemon_overrides(cfg: SoakConfig) -> dict[str, dict]:
     return overrides
 
 
+def inprocess_timing(cfg: SoakConfig, shared: dict[str, float]) -> dict[str, float]:
+    """The in-process soak's loop timing: --actuation-delay / --deadline where given, the rest
+    from ``shared`` (the in-process rig's)."""
+    return {"actuation_delay": cfg.actuation_delay if cfg.actuation_delay is not None
+            else shared["actuation_delay"],
+            "deadline": cfg.deadline if cfg.deadline is not None else shared["deadline"]}
+
+
 def _run_inprocess(cfg: SoakConfig, ctrl_channel: str, schedule, sensor_faults: list,
                    log_path: Path, interval: float, say) -> tuple[int, dict[str, Any]]:
     """The host-only quick soak: everything in this process on the in-process virtual bus."""
@@ -175,8 +187,8 @@ def _run_inprocess(cfg: SoakConfig, ctrl_channel: str, schedule, sensor_faults: 
     from hil.rig import DaemonThread
 
     rep: dict[str, Any] = {"process_errors": []}
-    daemon = DaemonThread("virtual", ctrl_channel, cfg.controller, cfg.params,
-                          _daemon_overrides(cfg))
+    overrides = _daemon_overrides(cfg)
+    daemon = DaemonThread("virtual", ctrl_channel, cfg.controller, cfg.params, overrides)
     injector = None
     old = sys.getswitchinterval()
     sys.setswitchinterval(0.0002)
@@ -195,7 +207,8 @@ def _run_inprocess(cfg: SoakConfig, ctrl_channel: str, schedule, sensor_faults: 
                                      cfg.segment, cfg.seed, cfg.command_timeout_cycles,
                                      ready=mem.start, slip_after=cfg.slip_after,
                                      outputs="sensors" if cfg.estimator == "kalman"
-                                     else "state", sensor_faults=sensor_faults)
+                                     else "state", sensor_faults=sensor_faults,
+                                     tau_c=overrides["timing"]["actuation_delay"])
         except Exception as exc:  # noqa: BLE001 - reported as a process error
             rep["process_errors"].append(f"plant node failed: {exc!r}")
         rep["memory_samples"] = mem.stop()

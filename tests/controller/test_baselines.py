@@ -273,19 +273,20 @@ def test_sh_add_difference_acceleration_is_a_backward_difference():
         ShAddController(PARAMS, acc_source="imu")
 
 
-def test_clipped_lq_with_damper_lag_tracks_the_lagged_demand():
-    c = ClippedLqController(PARAMS, damper_lag=True)
+@pytest.mark.parametrize("tau_c", [0.0025, 0.005])
+def test_clipped_lq_with_damper_lag_tracks_the_lagged_demand(tau_c):
+    c = ClippedLqController(PARAMS, damper_lag=True, tau_c=tau_c)
     assert c.K.shape == (4, N_STATES + 4)
     assert max(abs(np.linalg.eigvals(c.closed_loop()))) < 1.0
     tau = PARAMS.dampers.time_constant
-    a = np.exp(-c.tau_c / tau)
+    a = np.exp(-c.ts / tau)  # each demand acts for one period
     c.reset()
     w_ref = np.zeros(4)
     u_prev = np.zeros(4)
     for _ in range(6):  # states with motion, so the commands vary
         x = RNG.normal(size=N_STATES) * np.r_[np.full(11, 0.005), np.full(11, 0.2)]
         u = c.command(meas(x))
-        # tau_c = Ts: the demand u_prev acts from the previous t + tau_c to t + tau_c.
+        # the demand u_prev acts from the previous t + tau_c to t + tau_c: w where u starts
         w_ref = a * w_ref + (1 - a) * u_prev / c.u_max
         np.testing.assert_allclose(c._w_act, w_ref, atol=1e-12)
         u_prev = u
@@ -307,16 +308,17 @@ def test_comfort_baselines_lower_the_weighted_vertical_cab_acceleration(name):
     assert ctrl["bumpstop_contacts"] == 0
 
 
-def test_sh_add_lag_estimate_of_the_applied_force_follows_the_commands():
-    c = ShAddController(PARAMS, acc_source="model-lag")
+@pytest.mark.parametrize("tau_c", [0.0025, 0.005])
+def test_sh_add_lag_estimate_of_the_applied_force_follows_the_commands(tau_c):
+    c = ShAddController(PARAMS, acc_source="model-lag", tau_c=tau_c)
     tau = PARAMS.dampers.time_constant
-    b = np.exp(-c.tau_c / tau)
+    b = np.exp(-c.dt_ctrl / tau)  # each command acts for one period
     c.reset()
     w_ref, u_prev = np.zeros(4), np.zeros(4)
     for _ in range(5):
         x = RNG.normal(size=N_STATES) * np.r_[np.full(11, 0.005), np.full(11, 0.3)]
         u = c.command(meas(x))
-        w_ref = b * w_ref + (1 - b) * u_prev  # tau_c = dt_ctrl: one lag step per command
+        w_ref = b * w_ref + (1 - b) * u_prev  # w where u_prev starts acting: one lag step
         np.testing.assert_allclose(c._w_act, w_ref, atol=1e-9)
         assert np.all(REGION.contains(x[DEFL_RATE], u, tol=1e-6))
         u_prev = u

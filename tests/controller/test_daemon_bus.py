@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controller.daemon.config import TimingConfig
 from dbc.sequence import ANSWER_CYCLES
 from plant.damper_region import PassivityRegion
 from tests.controller.daemon_bus import (
@@ -29,7 +30,7 @@ from tests.controller.daemon_bus import (
 
 REGION = PassivityRegion.from_params(PARAMS.dampers)
 F_TOL = 8.0 + 1e-6  # N, half the DBC force step
-DEADLINE = 0.004
+DEADLINE = TimingConfig().deadline  # s, the daemon's default (2 ms)
 TOL_MS = 1.0  # median latency tolerance beyond the deadline
 FALLBACKS = {"FALLBACK_DEADLINE_MISS", "FALLBACK_STALE_INPUT", "FALLBACK_BAD_INPUT",
              "FALLBACK_SOLVER_FAILURE", "FALLBACK_SAFETY_REJECT", "FALLBACK_RECOVERING"}
@@ -229,7 +230,7 @@ def test_states_too_old_at_pick_up_are_skipped_counted_and_never_solved():
     """The loop thread itself stalls for 100 ms (20 periods, beyond the 15 of the 4-bit
     sequence number) after answering states 100 and 200: the states queued meanwhile are read
     in one go and all but the newest are superseded; that one is itself older than
-    timing.max_state_age (= the 4 ms deadline) unless it arrived in the last 4 ms. After a
+    timing.max_state_age (= the 2 ms deadline) unless it arrived in the last 2 ms. After a
     100 ms stall at 250 with the sender silent for 120 ms from 252 on, state 251 is alone
     but 95 ms old.
     None of them is solved (input fault 'stale', counted). Those with fewer than 13 newer
@@ -571,9 +572,11 @@ def test_thesis_mpc_through_the_daemon_is_passive_and_active_when_on_time():
     assert_answered_or_skipped_stale(seen, summary, matched, 200)
     load = load_fallbacks(seen)
     # from the end of start-up recovery on (9 good states; a state skipped as stale on a loaded
-    # machine does not count towards it, so it may end after state 10)
+    # machine does not count towards it, so it may end after state 10; nor does a cycle whose
+    # answer missed the 2 ms deadline on a loaded machine: those are not counted here either)
     k0 = min(k for k in matched if matched[k][1].mode.name == "ACTIVE")
-    assert k0 <= 40, k0
+    machine = {k for k in load | stale_skipped(seen) if k < k0}
+    assert k0 - len(machine) <= 40, (k0, sorted(machine))
     modes = _modes(seen, matched, range(k0, 200))
     ks = [k for k in range(k0, 200) if k not in stale_skipped(seen)]
     assert all(m == "ACTIVE" for k, m in zip(ks, modes, strict=True) if k not in load)

@@ -91,14 +91,20 @@ def test_deadline_must_precede_the_actuation_instant():
 
 
 def test_actuation_timing_agrees_across_daemon_plant_mpc_and_offline_loop():
-    """Time-triggered actuation: one tau_c (= Ts = 5 ms) in every part that assumes it."""
+    """Time-triggered actuation: one tau_c (dbc/timing.py, 2.5 ms) in every part that assumes
+    it: the daemon, the plant node, the MPC, the baselines' delay models, the offline loop and
+    the campaign runs."""
     import inspect
 
+    from controller.baselines.clipped_lq import ClippedLqController
+    from controller.baselines.sh_add import ShAddController
     from controller.daemon.main import timing_mismatch
     from controller.daemon.worker import controller_timing
     from controller.mpc.settings import MpcSettings
     from controller.registry import make_controller
     from dbc.database import CYCLE
+    from dbc.timing import ACTUATION_DELAY
+    from hil.campaign.runner import TAU_C
     from hil.offline import run_closed_loop
     from hil.plant_node import NodeConfig
     from plant.params import load_params
@@ -106,15 +112,18 @@ def test_actuation_timing_agrees_across_daemon_plant_mpc_and_offline_loop():
     cfg = load_config(None)
     node = NodeConfig()
     offline_tau = inspect.signature(run_closed_loop).parameters["tau_c"].default
-    assert cfg.timing.actuation_delay == node.tau_c == MpcSettings().tau_c == offline_tau
+    sh_tau = inspect.signature(ShAddController).parameters["tau_c"].default
+    lq_tau = inspect.signature(ClippedLqController).parameters["tau_c"].default
+    assert cfg.timing.actuation_delay == node.tau_c == MpcSettings().tau_c == offline_tau \
+        == sh_tau == lq_tau == TAU_C == ACTUATION_DELAY == 0.0025
     assert cfg.timing.period == node.period == MpcSettings().ts == CYCLE
     mpc = make_controller("mpc", load_params(), None)
     info = controller_timing(mpc)
-    assert info == {"ts": 0.005, "tau_c": 0.005}
+    assert info == {"ts": 0.005, "tau_c": 0.0025}
     assert timing_mismatch(cfg, info) == ""
-    other = load_config(None, {"timing": {"actuation_delay": 0.0045, "deadline": 0.004,
+    other = load_config(None, {"timing": {"actuation_delay": 0.005, "deadline": 0.004,
                                           "deadline_margin": 0.0005}})
-    assert "timing.actuation_delay = 0.0045 s" in timing_mismatch(other, info)
+    assert "timing.actuation_delay = 0.005 s" in timing_mismatch(other, info)
 
 
 def test_max_state_age_defaults_to_the_deadline_and_cannot_reach_the_sequence_wrap():
@@ -122,8 +131,11 @@ def test_max_state_age_defaults_to_the_deadline_and_cannot_reach_the_sequence_wr
     cfg = load_config(None)
     assert cfg.timing.max_state_age is None and cfg.timing.state_age_limit == cfg.timing.deadline
     assert load_config(None, {"timing": {"max_state_age": 0.065}}).timing.state_age_limit == 0.065
-    with pytest.raises(ConfigError, match=r"c\.yaml: timing\.max_state_age \(0\.066 s\)"):
-        config_from_dict({"timing": {"max_state_age": 0.066}}, "c.yaml")
+    # 0.068 + the 2 ms deadline reaches 14 periods (0.070 s)
+    assert load_config(None, {"timing": {"max_state_age": 0.0679}}).timing.state_age_limit \
+        == 0.0679
+    with pytest.raises(ConfigError, match=r"c\.yaml: timing\.max_state_age \(0\.068 s\)"):
+        config_from_dict({"timing": {"max_state_age": 0.068}}, "c.yaml")
     ok = config_from_dict({"timing": {"max_state_age": 1.0},
                            "testing": {"lockstep_plant": True}}, "c.yaml")
     assert ok.timing.state_age_limit == 1.0

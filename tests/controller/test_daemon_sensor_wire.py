@@ -39,8 +39,8 @@ def readings(n: int, seed: int = 0) -> np.ndarray:
     return np.array(out)
 
 
-def wire() -> SensorWire:
-    return SensorWire(P, load_sensors(), period=T, actuation_delay=T)
+def wire(actuation_delay: float = T) -> SensorWire:
+    return SensorWire(P, load_sensors(), period=T, actuation_delay=actuation_delay)
 
 
 def frames_of(codec: SensorCodec, y: np.ndarray, k: int, t: float, drop: str | None = None):
@@ -50,8 +50,9 @@ def frames_of(codec: SensorCodec, y: np.ndarray, k: int, t: float, drop: str | N
     return [m for m in msgs if drop is None or m.arbitration_id != drop]
 
 
-def test_estimate_is_the_estimator_on_the_decoded_readings_and_acting_commands():
-    w, codec = wire(), SensorCodec()
+@pytest.mark.parametrize("tau_c", [T, T / 2])
+def test_estimate_is_the_estimator_on_the_decoded_readings_and_acting_commands(tau_c):
+    w, codec = wire(tau_c), SensorCodec()
     ref, _ = make_estimator(P)
     ys = readings(120)
     rng = np.random.default_rng(1)
@@ -63,11 +64,13 @@ def test_estimate_is_the_estimator_on_the_decoded_readings_and_acting_commands()
             events += [e for e in w.feed(m, 100.0 + k * T) if isinstance(e, StateEvent)]
         ev = events[-1]
         assert ev.seq == k % 15 and ev.meas.seq == k % 15
-        # the reference: the decoded readings, the command answering cycle k - 2 (tau_c = Ts)
-        # (the speed reading is passed through, not filtered: its holding does not matter)
-        u = u_sent.get(k - 2)
-        if u is None:
-            u = -c_fs * ref.x[DEFL_RATE]
+        # the reference: the decoded readings and the force over [t_{k-1}, t_k): tau_c = Ts
+        # the command answering cycle k - 2; tau_c = Ts / 2 the one answering k - 1 over the
+        # second half and k - 2 over the first (the speed reading is passed through)
+        def acting(j):
+            u = u_sent.get(j)
+            return -c_fs * ref.x[DEFL_RATE] if u is None else u
+        u = acting(k - 2) if tau_c == T else 0.5 * acting(k - 1) + 0.5 * acting(k - 2)
         ref.update(codec.quantize(y), u)
         assert not ev.faults
         assert np.array_equal(ev.meas.x, ref.x), k
@@ -149,7 +152,7 @@ def test_config_selects_the_wire_and_names_bad_keys(tmp_path):
         load_config(None, {"estimation": {"estimator": "ekf"}})
     with pytest.raises(ConfigError, match=r"frame_period 0\.005 s must equal timing\.period"):
         load_config(None, {"estimation": {"estimator": "kalman"},
-                           "timing": {"period": 0.01, "deadline": 0.004}})
+                           "timing": {"period": 0.01, "deadline": 0.002}})
 
 
 def test_watchdog_has_a_fault_kind_for_every_monitor_kind():

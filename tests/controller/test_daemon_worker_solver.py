@@ -103,3 +103,20 @@ def test_the_real_time_set_up_goes_through_controller_realtime(monkeypatch):
     assert calls == []
     apply_realtime(WorkerSpec(cpu_affinity=(1,), sched_priority=49))
     assert calls == [("cpu", (1,)), ("fifo", 49)]
+
+
+@pytest.mark.parametrize("name", ["mpc-daqp", "mpc"])
+def test_the_solver_process_designs_the_mpc_for_the_daemons_actuation_delay(name):
+    """The MPC family predicts over timing.actuation_delay (WorkerSpec.actuation_delay), so its
+    design timing agrees with the daemon's whatever the delay; a baseline ignores it; without
+    one the preset's tau_c (dbc/timing.py)."""
+    from controller.daemon.worker.solver import build_controller
+    from dbc.timing import ACTUATION_DELAY
+
+    for delay in (0.005, 0.0025):
+        ctrl = build_controller(WorkerSpec(controller=name, actuation_delay=delay))
+        assert controller_timing(ctrl) == {"ts": 0.005, "tau_c": delay}
+    assert controller_timing(build_controller(WorkerSpec(controller=name))) == \
+        {"ts": 0.005, "tau_c": ACTUATION_DELAY}
+    sky = build_controller(WorkerSpec(controller="skyhook", actuation_delay=0.005))
+    assert controller_timing(sky) == {}

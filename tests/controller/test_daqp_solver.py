@@ -159,26 +159,31 @@ def test_sign_switching_never_worse_and_often_better(loop):
 def test_a_worse_reread_pattern_is_not_taken(loop, monkeypatch):
     """The answer sent is the best of the patterns solved: a re-read pattern whose optimum is
     worse but feasible (here: the first damper's group of the last step forced to the other
-    side) is solved and dropped."""
+    side, on the first captured QP where that pattern is feasible) is solved and dropped."""
     f, qps = loop
-    qp = qps[60]
-    first = DaqpSolver(f, max_resolves=0).solve(qp)
-    solver = DaqpSolver(f, max_resolves=1, warm_start=False)
-    flipped = qp.p.copy()
-    flipped[-4] = -flipped[-4]
-    monkeypatch.setattr(solver, "group_velocity", lambda q, U: flipped.copy())
     calls = []
-    run = type(solver._workspace(qp)).run
+    ws_type = type(DaqpSolver(f)._workspace(qps[0]))
+    run = ws_type.run
 
     def counted(self, *a):
         out = run(self, *a)
         calls.append((out[2], out[3]))  # DAQP's exit flag and objective
         return out
 
-    monkeypatch.setattr(type(solver._workspace(qp)), "run", counted)
-    res = solver.solve(qp)
-    assert [c[0] for c in calls] == [1, 1]  # both optimal (feasible)
-    assert calls[1][1] > calls[0][1] + 1e-6  # and the re-read pattern worse
+    monkeypatch.setattr(ws_type, "run", counted)
+    for qp in qps[:300]:
+        first = DaqpSolver(f, max_resolves=0).solve(qp)
+        solver = DaqpSolver(f, max_resolves=1, warm_start=False)
+        flipped = qp.p.copy()
+        flipped[-4] = -flipped[-4]
+        solver.group_velocity = lambda q, U, fl=flipped: fl.copy()  # type: ignore[method-assign]
+        calls.clear()
+        res = solver.solve(qp)
+        # both optimal (feasible), the re-read pattern's optimum worse
+        if [c[0] for c in calls] == [1, 1] and calls[1][1] > calls[0][1] + 1e-6:
+            break
+    else:
+        pytest.fail("no captured QP with a feasible, worse flipped pattern")
     np.testing.assert_array_equal(res.p, qp.p)
     assert res.objective == pytest.approx(first.objective, rel=1e-12)
 

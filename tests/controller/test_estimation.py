@@ -165,3 +165,27 @@ def test_estimation_error_is_within_the_predicted_covariance():
     assert np.all((ratio > 0.6) & (ratio < 1.6)), np.round(ratio, 2)
     # the lag states are known exactly (no noise on them)
     assert np.max(np.abs(err[skip:, I_W])) < 1e-6
+
+
+def test_the_filter_input_is_the_time_weighted_mean_of_the_commands_acting_in_the_cycle():
+    """EstimatedStateSource: with the actuation instant inside the period (tau_c = Ts / 2) the
+    force over [t_k0, t_k0 + Ts) is half the command acting before t_k0 + tau_c and half the
+    one from there; before any command, and for a fail-safe answer (None), the fail-safe law
+    -c_fs v at the estimated velocity stands in."""
+    from collections import deque
+
+    from controller.estimation.source import EstimatedStateSource
+    from plant.state import DEFL_RATE
+
+    src = EstimatedStateSource(P, seed=0)
+    src.n_ctrl, src._delay, src._acting, src._u = 4, 2, deque(), None
+    src.estimator.x[DEFL_RATE] = [0.1, -0.2, 0.3, 0.0]
+    law = -P.dampers.failsafe_coefficient * src.estimator.x[DEFL_RATE]
+    a, b = np.array([100.0, 200.0, -300.0, 0.0]), np.array([-50.0, 0.0, 50.0, 400.0])
+    src.commanded(0, a)  # acts from sample 2
+    src.commanded(4, b)  # from 6
+    src.commanded(8, None)  # fail-safe from 10
+    np.testing.assert_allclose(src._acting_over(0), 0.5 * law + 0.5 * a)
+    np.testing.assert_allclose(src._acting_over(4), 0.5 * a + 0.5 * b)
+    np.testing.assert_allclose(src._acting_over(8), 0.5 * b + 0.5 * law)
+    np.testing.assert_allclose(src._acting_over(12), law)

@@ -234,7 +234,7 @@ class MonitoredSource:
         y = self.src.stream.read()
         if self.fault is not None:
             y = self.fault(self.frame, y.copy())
-        u = self.src._acting_command(k - self.src.n_ctrl)
+        u = self.src._acting_over(k - self.src.n_ctrl)
         x = self.est.update(y, u)
         f = self.mon.check(y, self.est.innovation, self.est.innovation_std)
         if f:

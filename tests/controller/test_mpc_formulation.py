@@ -58,12 +58,13 @@ def test_condensed_cost_and_predictions_match_simulation(small):
     assert np.all(np.linalg.eigvalsh(small.H) > 0)
 
 
+@pytest.mark.parametrize("tau_c", [0.0025, 0.005])
 @pytest.mark.parametrize("lag", [False, True])
-def test_eq_3_1_and_3_2_discretisation_match_the_continuous_model(lag):
+def test_eq_3_1_and_3_2_discretisation_match_the_continuous_model(lag, tau_c):
     """x^0 = A(tau_c) x + B(tau_c) u_prev and the Ts steps equal a fine integration of the
     c_b = 0 / c_b = 1 design model, with the damper lag w' = (u - w)/tau when modelled."""
-    f = MpcFormulation(build_design_model(PARAMS), REGION, MpcSettings(nu=2, ny=10,
-                                                                         damper_lag=lag))
+    f = MpcFormulation(build_design_model(PARAMS), REGION,
+                       MpcSettings(nu=2, ny=10, damper_lag=lag, tau_c=tau_c))
     tau = PARAMS.dampers.time_constant
     x = np.zeros(22)
     x[11] = 0.3
@@ -99,9 +100,12 @@ def test_eq_3_1_and_3_2_discretisation_match_the_continuous_model(lag):
                                rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(f.Ap @ xa, integrate(1.0, f.settings.ts, np.zeros(4)),
                                rtol=1e-5, atol=1e-7)
-    if lag:  # the controller's lag-state bookkeeping (tau_c = Ts: the predicted lag state)
-        np.testing.assert_allclose(f.next_internal(f.predict_x0(x, u, w0), np.zeros(4)),
-                                   ref[22:], rtol=1e-6)
+    if lag:  # the controller's lag-state bookkeeping: w at t_{i+1} = w(t_i + tau_c) lagged
+        # towards the command sent now over the rest of the period (exact first-order lag)
+        u_sent = np.array([0.1, 0.2, -0.3, 0.0])
+        e = np.exp(-(f.settings.ts - tau_c) / tau)
+        np.testing.assert_allclose(f.next_internal(f.predict_x0(x, u, w0), u_sent),
+                                   e * ref[22:] + (1 - e) * u_sent, rtol=1e-6, atol=1e-12)
 
 
 @settings(max_examples=200, deadline=None)

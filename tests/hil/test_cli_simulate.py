@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from dbc.timing import ACTUATION_DELAY
 from hil import cli
 from hil.commands import simulate
 from hil.metrics import METRIC_KEYS
@@ -63,8 +64,8 @@ def test_simulate_json_schema(fake, capsys):
     assert data["bump-single"]["mpc"]["change_pct"]["az_w_rms"] == pytest.approx(-50.0, abs=0.5)
     assert passive["yaw_rate_dev_rms"] is None  # reference zero -> null
     # the passive reference ran with passive dampers, the controller with semi-active ones
-    assert ("bump-single", "passive", "passive", 0.005, 0.005) in fake
-    assert ("bump-single", "mpc", "semi-active", 0.005, 0.005) in fake
+    assert ("bump-single", "passive", "passive", 0.005, ACTUATION_DELAY) in fake
+    assert ("bump-single", "mpc", "semi-active", 0.005, ACTUATION_DELAY) in fake
     assert "[" in err and "2/2" in err  # progress bar on stderr
 
 

@@ -14,7 +14,7 @@ the suite; CI runs them there).
 
 Timing bounds (environment: User-Mode Linux 6.1 on a 2-vCPU Firecracker guest, one UML CPU,
 ~8-21 us per syscall, a shared host; see docs/soak.md): every matched command is on the bus
-within the daemon's 4 ms deadline (+ 2 ms tolerance for the UML scheduler) or is a marked
+within the daemon's 2 ms deadline (+ 2 ms tolerance for the UML scheduler) or is a marked
 fallback; the first second after start is warm-up and is not measured.
 """
 
@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 import yaml
 
+from controller.daemon.config import TimingConfig
 from controller.realtime import FAULTS_PRIORITY, PLANT_PRIORITY
 from dbc import database as dbm
 from dbc.codec import Codec, CommandMode, DamperMode
@@ -60,18 +61,27 @@ pytestmark = pytest.mark.vcan
 
 BIN = Path(sys.executable).parent
 CLI = [str(BIN / "truck-hil")] if (BIN / "truck-hil").exists() else [sys.executable, "-m", "hil"]
-DEADLINE = 0.004  # s, the daemon's default timing.deadline
+UML = os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml"
+# The thesis's loop timing (tau_c = Ts, the daemon's deadline 4 ms) for the real-time rig inside
+# User-Mode Linux: there every syscall costs ~21 us and the daemon's own answer to a skyhook
+# state can take longer than the default's 1.5 ms send time (docs/soak.md, "The rig's timing
+# inside UML"), so the default timing (tau_c 2.5 ms, deadline 2 ms) is a figure of the host's
+# bench (docs/daemon.md), not of UML. On a native vcan the defaults.
+THESIS_TIMING = {"actuation_delay": 0.005, "deadline": 0.004}
+RIG_TIMING: dict | None = THESIS_TIMING if UML else None
+DEADLINE = (RIG_TIMING or {}).get("deadline", TimingConfig().deadline)  # s, the rig daemon's
 UML_TOL = 0.002  # s, scheduler slack on UML's one CPU
 # At most this share of the answers may be deadline fallbacks that the rig above the daemon
 # does not explain: the daemon must mostly drive the dampers, but where UML's one CPU is nearly
 # saturated (a slow host) the daemon and its solver miss deadlines on their own. How often it
 # makes the deadline is the bench's and the soak's figure (docs/soak.md), not a pass mark here.
 OWN_MISS_SHARE = 0.5
-SEND_AT = DEADLINE - 0.0005  # s, the daemon's send time (timing.deadline_margin 0.5 ms)
-DEADLINE_TAKEN_S = 0.001  # s: a deadline fallback with this much of its cycle taken by the rig
-# above the daemon (contention canary) is the rig's: skyhook's own answer needs far less than
-# the 3.5 ms to its send time
+SEND_AT = DEADLINE - TimingConfig().deadline_margin  # s, the daemon's send time
+DEADLINE_TAKEN_S = SEND_AT / 3.5  # s: a deadline fallback with this much of its cycle taken by
+# the rig above the daemon (contention canary) is the rig's: skyhook's own answer needs far less
+# than the rest of the time to its send time (1 ms of 3.5 ms in UML)
 WARMUP = 1.0  # s after the first state, not measured
+
 SLIP_AFTER = 0.005  # s: the plant re-bases its clock when stalled longer (no state burst)
 MAX_STATE_AGE = 0.045  # s: the daemon answers states up to this old (9 cycles < 15: no alias)
 PLANT_CAP_S = 60.0  # s: longest run of a plant the test stops itself (Rig.until_stopped)
@@ -99,6 +109,7 @@ class Rig:
 
     def __init__(self, tmp: Path, plant_channel: str = "vcan0") -> None:
         self.tmp, self.ch = tmp, plant_channel
+        self.timing: dict | None = RIG_TIMING  # daemon timing + plant tau_c; None: defaults
         self.procs: list[subprocess.Popen] = []
         self.log = tmp / "bus.log"
         self.daemon: subprocess.Popen | None = None
@@ -114,6 +125,9 @@ class Rig:
     def start_daemon(self, controller="passive", channel=None, config=None, name="daemon",
                      filters=True):
         cfg_file = self.tmp / f"{name}.yaml"
+        if self.timing is not None:
+            config = dict(config or {})
+            config["timing"] = {**self.timing, **config.get("timing", {})}
         cfg_file.write_text(yaml.safe_dump(daemon_config(config, filters)))
         ch = channel or self.ch
         p = self._spawn(CLI + ["controller", "--interface", "socketcan", "--channel", ch,
@@ -156,9 +170,10 @@ class Rig:
         for ``until_stopped``, at :meth:`stop_plant`)."""
         slip = (["--slip-after-ms", str(1e3 * SLIP_AFTER), "--rt-priority", str(PLANT_PRIORITY)]
                 if clock == "realtime" else ["--lockstep-wait", str(LOCKSTEP_WAIT_S)])
+        tau = ["--tau-c", str(self.timing["actuation_delay"])] if self.timing is not None else []
         argv = CLI + ["plant", "--interface", "socketcan", "--channel", self.ch, "--clock",
                       clock, "--duration", str(duration), "--settle", str(settle), "--json",
-                      *slip, *extra]
+                      *slip, *tau, *extra]
         out = open(self.tmp / "plant.json", "wb")
         p = self._spawn(argv, "plant", stdout=out)
         out.close()
@@ -223,13 +238,20 @@ class Rig:
 # fail-safe, recovery) are strict with no such exception, and their windows are timed from the
 # events the test saw (the daemon ready, SIGCONT, the proxy's last fault), not from the plant's
 # start. The judging helpers: tests/hil/vcan_judging.py.
-UML = os.environ.get("TRUCK_HIL_VCAN_RUNNER") == "uml"
+
+
+def soak_timing_args() -> list[str]:
+    """``truck-hil soak`` options for RIG_TIMING (none on a native vcan)."""
+    if RIG_TIMING is None:
+        return []
+    return ["--actuation-delay", str(RIG_TIMING["actuation_delay"]),
+            "--deadline", str(RIG_TIMING["deadline"])]
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
     """The test's daemon config over the rig's base (as the soak's, hil/soak/runner.py): states are
     answered up to 45 ms old (with the passive deadline-miss fallback when late) instead of
-    skipped from the 4 ms deadline on, so the UML scheduler's stalls do not leave cycles
+    skipped from the 2 ms deadline on, so the UML scheduler's stalls do not leave cycles
     unanswered; kernel receive filters unless the test counts foreign frames."""
     base: dict = {"timing": {"max_state_age": MAX_STATE_AGE}}
     if filters:
@@ -390,6 +412,7 @@ def _rel(a, b) -> float:
 
 @pytest.mark.parametrize("controller,tol", [("passive", 0.01), ("mpc", 0.02)])
 def test_lockstep_over_vcan_equals_offline(rig, controller, tol):
+    rig.timing = None  # lockstep keeps no wall-clock deadline: the default timing, as offline
     rig.start_daemon(controller, config=LOCKSTEP_CFG)
     rig.start_recorder()
     plant = rig.plant(duration=2.0, settle=0.5, clock="lockstep")
@@ -616,8 +639,8 @@ def short_soak(tmp_path_factory):
     ctrl = "mpc-c" if UML else "mpc"
     with StallCanary(tmp / "canary.json") as canary:
         r = subprocess.run(CLI + ["soak", "--duration", dur, "--controller", ctrl, "--log",
-                                  str(log), "--json"], capture_output=True, text=True,
-                           timeout=900)
+                                  str(log), "--json", *soak_timing_args()],
+                           capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     return r.returncode, json.loads(r.stdout), log, canary.report
 

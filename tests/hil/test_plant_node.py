@@ -21,6 +21,7 @@ from controller.daemon.loop import LOCKSTEP_MAX_SPREAD
 from dbc.codec import Codec, CommandMode, DamperCommand, DamperMode
 from dbc.database import ID_DAMPER_STATUS
 from dbc.receiver import StateReceiver
+from dbc.timing import ACTUATION_DELAY, CYCLE
 from hil.offline import PLANT_DT, run_closed_loop
 from hil.plant_node import NodeConfig, NodeConfigError, PlantNode
 from plant.params import load_params
@@ -105,6 +106,11 @@ class Responder:
         self.bus.shutdown()
 
 
+def k_act(exc, m: int, tau_c: float = ACTUATION_DELAY) -> int:
+    """Plant sample of actuation instant A_m = t_m + tau_c (the command acts from there)."""
+    return round((m * CYCLE + tau_c) / exc.dt)
+
+
 def run_node(duration: float = 0.6, clock: str = "lockstep", interface: str = "virtual",
              channel: str | None = None, **kw):
     channel = channel or f"plant-node-test-{next(_ch)}"
@@ -127,12 +133,17 @@ def run_node(duration: float = 0.6, clock: str = "lockstep", interface: str = "v
     return exc, res
 
 
-def test_lockstep_applies_commands_at_the_offline_instants():
-    exc, res = run_node()
-    off = run_closed_loop(PARAMS, exc, ScriptedController())
+@pytest.mark.parametrize("tau_c", [ACTUATION_DELAY, CYCLE, CYCLE + ACTUATION_DELAY])
+def test_lockstep_applies_commands_at_the_offline_instants(tau_c):
+    """Between two state instants (the default), on one and past one: command n acts from
+    sample round((t_n + tau_c) / dt), held until the next, in the node and offline alike."""
+    exc, res = run_node(tau_c=tau_c)
+    off = run_closed_loop(PARAMS, exc, ScriptedController(), tau_c=tau_c)
     held_bus = res.trajectory.extra["command"]
     held_off = off.extra["command"]
     assert np.array_equal(held_bus, held_off, equal_nan=True)
+    first = k_act(exc, 0, tau_c)  # A_0: before it the damper's start-up law (NaN)
+    assert np.all(np.isnan(held_bus[:first])) and np.array_equal(held_bus[first], f_of(0))
     # and therefore the same trajectory (the damper is the same model)
     assert np.allclose(res.trajectory.susp_defl, off.susp_defl, rtol=0, atol=1e-12)
     assert set(res.applied_how) == {"on_time"}
@@ -177,7 +188,7 @@ def test_yielding_for_the_answer_changes_nothing_the_damper_does():
     on_time = [m for m, how in enumerate(res.applied_how) if how == "on_time"]
     assert on_time and all(m % 10 != 5 for m in on_time)
     for m in on_time:
-        k = (m + 1) * n_ctrl
+        k = k_act(exc, m)
         if k < len(held_off):
             assert np.array_equal(held_bus[k], f_of(m)), m
     assert res.states_sent == (exc.t.size - 1) // n_ctrl + 1  # every instant, none lost
@@ -197,9 +208,8 @@ def test_failsafe_after_the_command_timeout(timeout):
     assert how[last + timeout] == "failsafe"
     assert set(how[last + timeout:]) == {"failsafe"}
     assert res.damper_modes[last + timeout] == DamperMode.FAILSAFE_TIMEOUT.name
-    n_ctrl = round(0.005 / exc.dt)
     held = res.trajectory.extra["command"]
-    k_fs = (last + timeout + 1) * n_ctrl
+    k_fs = k_act(exc, last + timeout)
     assert np.all(np.isnan(held[k_fs:]))  # the damper's own fail-safe law from A_{last+timeout}
     assert np.array_equal(held[k_fs - 1], f_of(last))  # held until then
 
@@ -214,11 +224,10 @@ def test_corrupted_commands_never_reach_the_damper():
     assert res.damper_modes[25] == DamperMode.FAILSAFE_BAD_COMMAND.name
     errs = res.summary["audit"]["e2e_errors"]
     assert errs.get("WRONG_CRC") == len(bad) and errs.get("WRONG_SEQUENCE") == 1
-    n_ctrl = round(0.005 / exc.dt)
-    held = res.trajectory.extra["command"]  # A_m acts from sample (m + 1) * n_ctrl
-    assert np.array_equal(held[22 * n_ctrl - 1], f_of(19))
-    assert np.all(np.isnan(held[22 * n_ctrl:32 * n_ctrl]))
-    assert np.array_equal(held[32 * n_ctrl], f_of(31))
+    held = res.trajectory.extra["command"]  # A_m acts from sample k_act(m)
+    assert np.array_equal(held[k_act(exc, 21) - 1], f_of(19))
+    assert np.all(np.isnan(held[k_act(exc, 21):k_act(exc, 31)]))
+    assert np.array_equal(held[k_act(exc, 31)], f_of(31))
 
 
 def test_late_command_is_applied_at_the_next_instant():
@@ -229,12 +238,11 @@ def test_late_command_is_applied_at_the_next_instant():
     how = res.applied_how
     assert how[29] == "on_time" and how[30] == "hold" and how[31] == "late"
     assert how[32] == "on_time"
-    n_ctrl = round(0.005 / exc.dt)
     held = res.trajectory.extra["command"]
-    assert np.array_equal(held[31 * n_ctrl], f_of(29))  # A_30: still 29
-    assert np.array_equal(held[32 * n_ctrl], f_of(30))  # A_31: the late 30
+    assert np.array_equal(held[k_act(exc, 30)], f_of(29))  # A_30: still 29
+    assert np.array_equal(held[k_act(exc, 31)], f_of(30))  # A_31: the late 30
     rec = next(r for r in res.commands if r.state_n == 30)
-    assert rec.applied == "late" and rec.t_applied == pytest.approx(exc.t[32 * n_ctrl])
+    assert rec.applied == "late" and rec.t_applied == pytest.approx(exc.t[k_act(exc, 31)])
 
 
 SKIPS = {20} | set(range(30, 44)) | set(range(60, 75)) | set(range(100, 140))  # 1, 14, 15, 40
@@ -377,8 +385,9 @@ def test_bad_configuration_names_the_field():
     exc = build_scenario("random-road", PARAMS, PLANT_DT, duration=0.1, t_start=0.1)
     bus = can.Bus(interface="virtual", channel="plant-node-bad")
     try:
-        with pytest.raises(NodeConfigError, match="tau_c"):
-            PlantNode(PARAMS, exc, bus, NodeConfig(tau_c=0.0025))
+        with pytest.raises(NodeConfigError, match="tau_c = 0.00125 s must be a whole number "
+                                                  "of the plant's RK4 steps"):
+            PlantNode(PARAMS, exc, bus, NodeConfig(tau_c=0.00125))  # one sample, not a step
     finally:
         bus.shutdown()
 

@@ -88,3 +88,30 @@ def test_close_kills_what_still_runs(tmp_path):
     rig.close()
     assert p.poll() is not None and p.returncode != 0
     assert all(f.closed for f in rig.err_files.values())
+
+
+def test_the_soak_timing_reaches_the_plant_and_the_daemon(tmp_path):
+    """--actuation-delay / --deadline: the plant's tau_c and the daemon's timing keys, in the
+    YAML the daemon loads (under the socketcan config's timing section, or alone); the daemon's
+    config then loads with them; none of it by default."""
+    import yaml
+
+    from controller.daemon.config import load_config
+
+    rig = _rig(tmp_path, actuation_delay=0.005, deadline=0.004)
+    assert _option(rig.plant_argv(False, tmp_path / "ready"), "--tau-c") == "0.005"
+    argv = rig.daemon_argv()
+    cfg = load_config(_option(argv, "--config"))
+    assert cfg.timing.actuation_delay == 0.005 and cfg.timing.deadline == 0.004
+    assert cfg.timing.max_state_age == 0.045 and cfg.bus.filter_pgns
+    (tmp_path / "v").mkdir()
+    virtual = _rig(tmp_path / "v", interface="virtual", actuation_delay=0.005, deadline=0.004)
+    text = (tmp_path / "v" / "daemon.yaml")
+    virtual.daemon_argv()
+    assert yaml.safe_load(text.read_text()) == {"timing": {"actuation_delay": 0.005,
+                                                           "deadline": 0.004}}
+    (tmp_path / "d").mkdir()
+    plain = _rig(tmp_path / "d")
+    assert "--tau-c" not in plain.plant_argv(False, tmp_path / "ready")
+    plain.daemon_argv()
+    assert (tmp_path / "d" / "daemon.yaml").read_text() == DAEMON_SOCKETCAN_YAML

@@ -213,14 +213,15 @@ def test_short_soak_on_sensor_frames_on_vcan0_passes_its_verdict(tmp_path):
     own processes): the plant sends the sensor frames, the daemon estimates; nothing active at
     the true velocity and no sensor found faulty (behaviour: strict); the verdict judged
     against the stall canary as the CI soak's (tests/hil/test_hil_vcan.py)."""
-    from tests.hil.test_hil_vcan import CLI, UML, machine_judged
+    from tests.hil.test_hil_vcan import CLI, UML, machine_judged, soak_timing_args
 
     require_vcan("vcan0")
     log = tmp_path / "soak.log"
     ctrl = "mpc-c" if UML else "mpc"
     with StallCanary(tmp_path / "canary.json") as canary:
         r = subprocess.run(CLI + ["soak", "--duration", "12s", "--warmup", "2s", "--controller",
-                                  ctrl, "--estimator", "kalman", "--log", str(log), "--json"],
+                                  ctrl, "--estimator", "kalman", "--log", str(log), "--json",
+                                  *soak_timing_args()],
                            capture_output=True, text=True, timeout=600)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     rep = json.loads(r.stdout)

@@ -119,10 +119,13 @@ def test_a_run_of_unanswered_states_is_a_late_event_of_its_own_window():
         "unanswered_states": 3, "unanswered_at": [{"t_s": 4.7, "states": 1},
                                                   {"t_s": 6.0, "states": 2}]})
     ev = unanswered_events(aud, TS, 0.045, 0.0035)
-    assert [e for run in ev for e in run] == pytest.approx([104.7, 104.745, 0.0415,
-                                                            106.0, 106.05, 0.0465])
-    # the first explained by a 45 ms stop inside its window, a 30 ms one is not enough
+    # each window opens a period before its first state (the state before it is taken first)
+    assert [e for run in ev for e in run] == pytest.approx([104.695, 104.745, 0.0415,
+                                                            105.995, 106.05, 0.0465])
+    # the first explained by a 45 ms stop inside its window, a 30 ms one is not enough, nor
+    # a 45 ms one that ended before the window
     assert canary([(104.746, 45.0)]).explains(*ev[0])
     assert not canary([(104.74, 30.0)]).explains(*ev[0])
+    assert not canary([(104.69, 45.0)]).explains(*ev[0])
     aud.summary = {"unanswered_states": 0, "unanswered_at": []}
     assert unanswered_events(aud, TS, 0.045, 0.0035) == []

@@ -32,7 +32,8 @@ from dbc.codec import CommandMode
 from hil.stall_canary import CanaryReport
 
 FALLBACK_MODES = {m.name for m in CommandMode if m.is_fallback}
-STOP_S = 0.003  # s: a machine stop that can make a cycle miss its 3.5 ms send time
+STOP_S = 0.003  # s: a machine stop that can make a cycle miss its send time (3.5 ms in UML's
+# rig timing, test_hil_vcan.RIG_TIMING)
 RECOVER_STATES = 150  # states (0.75 s) within which the daemon is ACTIVE again after a stall
 # (state, stalls) of each burst of a plan: its listed first state and its states' stalls
 Plan = Sequence[tuple[int, Sequence[str]]]
@@ -122,8 +123,10 @@ def unanswered_events(aud, period: float, max_age: float, send_at: float
     """The audit's runs of unanswered states (``unanswered_at``: the longest ones) as late
     events for :func:`judge_late_events`: a run of k states starting at t0 is the machine's
     (or the rig's) only if the daemon lost all but its send time ``send_at`` of each state's
-    ``max_age`` (the age up to which it answers, late, with a fallback) over the run: the
-    window [t0, t0 + (k - 1) period + max_age], excess (k - 1) period + max_age - send_at."""
+    ``max_age`` (the age up to which it answers, late, with a fallback) over the run: excess
+    (k - 1) period + max_age - send_at, in the window [t0 - period, t0 + (k - 1) period +
+    max_age]. The window opens a period early: the daemon takes up state n only after the
+    state before it, so a stop inside that state's period delays n as much."""
     s = aud.summary
     if not s["unanswered_states"]:
         return []
@@ -131,7 +134,7 @@ def unanswered_events(aud, period: float, max_age: float, send_at: float
     out = []
     for run in s["unanswered_at"]:
         t0, span = t_first + run["t_s"], (run["states"] - 1) * period
-        out.append((t0, t0 + span + max_age, span + max_age - send_at))
+        out.append((t0 - period, t0 + span + max_age, span + max_age - send_at))
     # runs beyond those listed are shorter than every listed one: judged by the listed ones
     return out
 

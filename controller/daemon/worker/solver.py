@@ -41,7 +41,8 @@ def build_controller(spec: WorkerSpec):
 
     Built by ``spec.factory`` if set, else by controller.registry.make_controller, for the
     truck of ``spec.params_path`` (None: the loaded truck) and the design truck of
-    ``spec.design_params_path`` (None: the same truck).
+    ``spec.design_params_path`` (None: the same truck); an MPC predicts over the daemon's
+    actuation delay (``spec.actuation_delay``).
 
     Returns:
         The controller: ``command(Measurement)`` gives its (4,) N forces, FL FR RL RR.
@@ -60,7 +61,7 @@ def build_controller(spec: WorkerSpec):
     else:
         from controller.registry import make_controller  # the controller engineer's registry
 
-        ctrl = make_controller(spec.controller, params, design)
+        ctrl = make_controller(spec.controller, params, design, tau_c=spec.actuation_delay)
     from controller.base import offline_only
 
     reason = offline_only(ctrl, spec.controller)  # config load refuses the name; this

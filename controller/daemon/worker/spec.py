@@ -56,6 +56,9 @@ class WorkerSpec:
     warmup_cycles: int = 50
     busy_poll: float = 0.0  # s: spin this long either side of the next expected request
     period: float = 0.005  # s between requests (the state period)
+    # s, timing.actuation_delay: the MPC family is designed for it (registry tau_c); None:
+    # the presets' (dbc/timing.py)
+    actuation_delay: float | None = None
     start_method: str = "forkserver"  # multiprocessing start method of the solver process
 
 
