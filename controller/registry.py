@@ -57,6 +57,7 @@ def _mpc(solver: str) -> Factory:
 
         return make_mpc(params, design, solver)
 
+    factory.delay_designed = True  # type: ignore[attr-defined]  # option 'tau_c'
     return factory
 
 
@@ -83,6 +84,7 @@ def _mpc_preview(kind: str) -> Factory:
         return make_mpc(params, opts, "daqp")
 
     factory.preview_oracle = kind == "oracle"  # type: ignore[attr-defined]  # offline only
+    factory.delay_designed = True  # type: ignore[attr-defined]  # option 'tau_c'
     return factory
 
 
@@ -96,6 +98,7 @@ def _mpc_c(solver: str) -> Factory:
 
         return make_c_mpc(params, design, solver)
 
+    factory.delay_designed = True  # type: ignore[attr-defined]  # option 'tau_c'
     return factory
 
 
@@ -122,8 +125,10 @@ CONTROLLERS: dict[str, Factory] = {
 }
 
 
-# The controllers that predict over the actuation delay (the MPC family: option 'tau_c').
-DELAY_DESIGNED = frozenset(n for n in CONTROLLERS if n.startswith("mpc"))
+# The controllers that predict over the actuation delay: their factory is marked
+# ``delay_designed`` and takes the design option 'tau_c' (s).
+DELAY_DESIGNED = frozenset(n for n, f in CONTROLLERS.items()
+                           if getattr(f, "delay_designed", False))
 
 
 def make_controller(name: str, params: TruckParams, design_params: Any = None,

@@ -14,5 +14,28 @@ lag). docs/control.md, "The actuation delay", has what the 2.5 ms buy.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 CYCLE = 0.005  # s, the 200 Hz loop: state period Ts
 ACTUATION_DELAY = 0.0025  # s, tau_c: command n acts from t_n + ACTUATION_DELAY
+DEADLINE = 0.002  # s after state n's arrival by which its command is on the bus
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    """Where in the cycle a loop's command acts: the daemon's ``timing`` keys (s)."""
+
+    actuation_delay: float  # s, tau_c (Eq. 3.1), also the plant's --tau-c
+    deadline: float  # s after the state's arrival, < actuation_delay
+
+    def section(self) -> dict[str, float]:
+        """The daemon config's ``timing`` entries for this timing."""
+        return {"actuation_delay": self.actuation_delay, "deadline": self.deadline}
+
+
+DEFAULT_TIMING = LoopTiming(ACTUATION_DELAY, DEADLINE)
+# The thesis's timing (tau_c = Ts, Appendix B; a 4 ms deadline), for loops whose processes
+# share one CPU or one GIL so that the daemon's own answer can take longer than the default's
+# 1.5 ms send time: the in-process rig and the demo (hil/rig.py, docs/hil.md) and the vcan rig
+# inside User-Mode Linux (docs/soak.md, "The rig's timing inside UML").
+THESIS_TIMING = LoopTiming(CYCLE, 0.004)

@@ -19,6 +19,7 @@ from typing import Any
 import can
 
 from controller.realtime import PLANT_PRIORITY, RECORDER_PRIORITY
+from dbc.timing import THESIS_TIMING
 from hil.sched import sched_fifo_while
 
 
@@ -158,12 +159,11 @@ ANSWER_WAIT_S = 0.003  # s the demo's plant node waits for a state's answer (Nod
 # emulated truck keeps real time first
 RECORDER_RT_PRIORITY = RECORDER_PRIORITY
 PLANT_RT_PRIORITY = PLANT_PRIORITY
-# The real-time in-process rig's loop timing: the thesis's (tau_c = Ts, deadline 4 ms), not the
-# wire's default (dbc/timing.py: 2.5 ms, deadline 2 ms). Plant node, daemon loop and recorder
-# share one process and its GIL, so the daemon's own latency is that of three threads, which
-# can exceed the default's 1.5 ms send time (measured: docs/hil.md). The daemon designs its MPC
-# for this delay.
-SHARED_PROCESS_TIMING = {"actuation_delay": 0.005, "deadline": 0.004}
+# The real-time in-process rig's loop timing: the thesis's (dbc.timing.THESIS_TIMING), not the
+# wire's default. Plant node, daemon loop and recorder share one process and its GIL, so the
+# daemon's own latency is that of three threads, which can exceed the default's 1.5 ms send
+# time (measured: docs/hil.md). The daemon designs its MPC for this delay.
+SHARED_PROCESS_TIMING = THESIS_TIMING.section()
 
 
 def _rig_overrides(clock: str, daemon_overrides: dict[str, dict] | None,

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from dbc.sequence import ALIAS_CYCLES
-from dbc.timing import ACTUATION_DELAY, CYCLE
+from dbc.timing import ACTUATION_DELAY, CYCLE, DEADLINE
 from plant.params.yaml_file import read_yaml
 
 # Controllers whose solve either releases the GIL (mpc-c, mpc-daqp-c: one ctypes call into the
@@ -98,7 +98,7 @@ class TimingConfig:
     """Section ``timing``: cycle, deadline and solver supervision (times in s)."""
 
     period: float = _f(CYCLE, kind="float", lo=1e-4, hi=1.0, doc="s, state period Ts")
-    deadline: float = _f(0.002, kind="float", lo=1e-4, hi=1.0,
+    deadline: float = _f(DEADLINE, kind="float", lo=1e-4, hi=1.0,
                          doc="s after the state's arrival by which the command is on the bus")
     deadline_margin: float = _f(0.0005, kind="float", lo=0.0, hi=0.01,
                                 doc="s before the deadline at which the fallback is sent")

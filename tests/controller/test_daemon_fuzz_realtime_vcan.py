@@ -79,7 +79,8 @@ from tests.controller.fuzz_frames import (
     unknown_id,
     with_id,
 )
-from tests.hil.test_hil_vcan import Rig, daemon_config, machine_judged
+from tests.hil.vcan_judging import machine_judged
+from tests.hil.vcan_rig import Rig, daemon_config
 
 pytestmark = pytest.mark.vcan
 

@@ -72,7 +72,7 @@ from tests.controller.fuzz_frames import (
 )
 from tests.controller.fuzz_frames import msg as _msg
 from tests.controller.fuzz_frames import with_id as _with_id
-from tests.hil.test_hil_vcan import LOCKSTEP_CFG, Rig
+from tests.hil.vcan_rig import LOCKSTEP_CFG, Rig
 
 pytestmark = pytest.mark.vcan
 

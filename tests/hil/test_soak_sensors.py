@@ -213,7 +213,8 @@ def test_short_soak_on_sensor_frames_on_vcan0_passes_its_verdict(tmp_path):
     own processes): the plant sends the sensor frames, the daemon estimates; nothing active at
     the true velocity and no sensor found faulty (behaviour: strict); the verdict judged
     against the stall canary as the CI soak's (tests/hil/test_hil_vcan.py)."""
-    from tests.hil.test_hil_vcan import CLI, UML, machine_judged, soak_timing_args
+    from tests.hil.vcan_judging import machine_judged
+    from tests.hil.vcan_rig import CLI, UML, soak_timing_args
 
     require_vcan("vcan0")
     log = tmp_path / "soak.log"
