@@ -27,7 +27,7 @@ controller:  # the control law, built once in the solver process
   # the passive coefficient
   params: null
   design_params: null             # controller design parameter YAML (null: = params)
-  time_budget: 0.001              # s, solver budget set on anytime controllers (time_budget_s)
+  time_budget: 0.0025             # s, solver budget set on anytime controllers (time_budget_s)
   # where the controller runs: process (own solver process; measured faster here), thread (a
   # solver thread of the daemon: only for solves that release the GIL or are short), inline (in
   # the loop thread: no IPC; only constant, passive); auto = thread for constant, mpc-c, mpc-
@@ -40,9 +40,9 @@ controller:  # the control law, built once in the solver process
 
 timing:  # cycle, deadline and solver-process supervision
   period: 0.005                   # s, state period Ts
-  deadline: 0.002                 # s after the state's arrival by which the command is on the bus
+  deadline: 0.004                 # s after the state's arrival by which the command is on the bus
   deadline_margin: 0.0005         # s before the deadline at which the fallback is sent
-  actuation_delay: 0.0025         # s, tau_c: the plant applies command n at t_n + tau_c
+  actuation_delay: 0.005          # s, tau_c: the plant applies command n at t_n + tau_c
   worker_start_timeout: 120.0     # s to wait for the solver process to be ready
   # s an unanswered request may age before the solver process is killed and restarted
   worker_restart_after: 1.0

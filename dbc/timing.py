@@ -6,10 +6,13 @@ the next one. Every room that needs these takes them from here: the MPC's design
 (controller/mpc/settings.py), the baselines' delay models, the daemon's ``timing`` defaults,
 the plant node (hil/plant_config.py) and the offline loop's runs (hil/campaign/runner.py).
 
-ACTUATION_DELAY is half a period: the controller's p99 answer time on the DAQP path is well
-under a millisecond (docs/control.md, "Timing"), so the thesis's tau_c = Ts (Appendix B, a
-whole period reserved for the solve) leaves 4 ms of dead time in a 15 ms loop (10 ms damper
-lag). docs/control.md, "The actuation delay", has what the 2.5 ms buy.
+The default is the thesis's: tau_c = Ts (Appendix B, a whole period for the answer) with the
+command on the bus 4 ms after the state. The Python daemon needs it: on the 2-vCPU reference
+machine its state-to-command latency (`truck-hil bench loop`, SCHED_FIFO, solver process) is
+p50 1.6-1.9 ms for mpc-daqp and mpc-preview, so FAST_TIMING's 1.5 ms send time made 70-97 %
+of the cycles deadline fallbacks, against 1 and 8 in 4000 at the default (docs/daemon.md,
+"Timing defaults"). FAST_TIMING (tau_c = Ts/2) is for loops that answer within its 1.5 ms
+at p99; docs/control.md, "The actuation delay", has what it buys in comfort.
 """
 
 from __future__ import annotations
@@ -17,8 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 CYCLE = 0.005  # s, the 200 Hz loop: state period Ts
-ACTUATION_DELAY = 0.0025  # s, tau_c: command n acts from t_n + ACTUATION_DELAY
-DEADLINE = 0.002  # s after state n's arrival by which its command is on the bus
+ACTUATION_DELAY = 0.005  # s, tau_c: command n acts from t_n + ACTUATION_DELAY
+DEADLINE = 0.004  # s after state n's arrival by which its command is on the bus
 
 
 @dataclass(frozen=True)
@@ -34,8 +37,10 @@ class LoopTiming:
 
 
 DEFAULT_TIMING = LoopTiming(ACTUATION_DELAY, DEADLINE)
-# The thesis's timing (tau_c = Ts, Appendix B; a 4 ms deadline), for loops whose processes
-# share one CPU or one GIL so that the daemon's own answer can take longer than the default's
-# 1.5 ms send time: the in-process rig and the demo (hil/rig.py, docs/hil.md) and the vcan rig
-# inside User-Mode Linux (docs/soak.md, "The rig's timing inside UML").
+# The thesis's timing, which loops whose processes share one CPU or one GIL need whatever the
+# default (the in-process rig and the demo, hil/rig.py; the vcan rig inside User-Mode Linux,
+# docs/soak.md "The rig's timing inside UML"): the daemon's own answer there can take longer
+# than a faster timing's send time.
 THESIS_TIMING = LoopTiming(CYCLE, 0.004)
+# Half a period: the command acts 2.5 ms after the state (deadline 2 ms, send time 1.5 ms).
+FAST_TIMING = LoopTiming(CYCLE / 2, 0.002)

@@ -4,8 +4,8 @@ Every control period Ts (5 ms) the node samples the plant's 22-state measurement
 the five TruckState frames (sequence n, E2E counter n mod 15), and acts as the damper ECU for
 the DamperCommand frames it receives. Actuation is **time-triggered** (thesis Eq. 3.1, Fig. 3.1,
 and the daemon's ``timing.actuation_delay``): the command answering state n is applied at the
-actuation instant A_n = t_n + tau_c (default dbc/timing.py's 2.5 ms, between two state
-instants; Ts = 5 ms is the thesis's) and held (zero order) until the
+actuation instant A_n = t_n + tau_c (default dbc/timing.py's Ts = 5 ms, the thesis's; a
+shorter delay puts it between two state instants) and held (zero order) until the
 next one, exactly as :func:`hil.offline.run_closed_loop` does. The damper model (lag, Algorithm-1
 saturation at the current velocity) is inside the plant, so the bus path and the offline loop
 drive the same actuator.

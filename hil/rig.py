@@ -174,7 +174,7 @@ def _rig_overrides(clock: str, daemon_overrides: dict[str, dict] | None,
     if clock == "realtime":
         # Plant node, daemon loop and recorder share one process and its GIL here, so the loop
         # can pick a state up several ms late on a loaded machine. Answer states up to 45 ms
-        # old (as the soak does; + the 2 ms deadline stays below ALIAS_CYCLES periods, where
+        # old (as the soak does; + the deadline stays below ALIAS_CYCLES periods, where
         # the 4-bit state_seq would alias): the damper ECU applies a late answer at its next
         # instant or holds, instead of the daemon leaving the cycle unanswered
         # (timing.max_state_age).

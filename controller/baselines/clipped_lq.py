@@ -43,7 +43,7 @@ from plant.params import TruckParams
 from plant.state import Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): input-weight scale rho and Q_zc_ddot (Table B.1: 18).
-CLIPPED_LQ_RHO = 1.0
+CLIPPED_LQ_RHO = 0.85
 CLIPPED_LQ_Q_ZACC = 4.0
 CLIPPED_LQ_DAMPER_LAG = True
 TS = CYCLE  # s, Appendix B

@@ -20,7 +20,7 @@ from controller.baselines.common import ParallelPassiveBase, make_with_options
 from plant.params import TruckParams
 
 # Tuned (hil/tuning.py, docs/baselines.md): c_gnd = GROUNDHOOK_RATIO * passive damping.
-GROUNDHOOK_RATIO = 1.0
+GROUNDHOOK_RATIO = 12.0
 GROUNDHOOK_CP_RATIO = 1.5
 
 

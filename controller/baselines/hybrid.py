@@ -22,9 +22,9 @@ from plant.params import TruckParams
 from plant.state import DEFL_RATE, Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): G = HYBRID_RATIO * passive damping, blend alpha.
-HYBRID_RATIO = 4.0
+HYBRID_RATIO = 6.0
 HYBRID_ALPHA = 0.9
-HYBRID_CP_RATIO = 0.2
+HYBRID_CP_RATIO = 0.0
 
 
 def hybrid_demand(v_s: np.ndarray, v_u: np.ndarray, v_rel: np.ndarray, gain: np.ndarray,

@@ -32,7 +32,7 @@ from plant.params import TruckParams
 from plant.state import DEFL_RATE, Measurement
 
 # Tuned (hil/tuning.py, docs/baselines.md): crossover alpha (rad/s) and c_high (N*s/m).
-SH_ADD_ALPHA = 2 * np.pi * 3.0
+SH_ADD_ALPHA = 2 * np.pi * 2.0
 SH_ADD_C_HIGH: float | None = None  # None: the damper region's c_max
 SH_ADD_ACC_SOURCE = "model-lag"
 ACC_SOURCES = ("model", "model-lag", "difference")

@@ -76,7 +76,7 @@ class ControllerSection:
                                 "gives the passivity region and the passive coefficient")
     design_params: str | None = _f(None, kind="str", nullable=True,
                                    doc="controller design parameter YAML (null: = params)")
-    time_budget: float = _f(0.001, kind="float", lo=1e-5, hi=0.1,
+    time_budget: float = _f(0.0025, kind="float", lo=1e-5, hi=0.1,
                             doc="s, solver budget set on anytime controllers (time_budget_s)")
     executor: str = _f("process", kind="str", choices=("process", "thread", "inline", "auto"),
                        doc="where the controller runs: process (own solver process; measured "

@@ -129,10 +129,10 @@ TUNED_SETTINGS = MpcSettings(damper_lag=True, iso_filters=True, weights=TUNED_WE
 PREVIEW_WEIGHTS = replace(TUNED_WEIGHTS, bpillar_z_wk=20.0, bpillar_x_wd=9.0)
 PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.3)
 # mpc-preview's weights: the sensor's road (the MAP road of controller/mpc/road_estimate.py)
-# keeps the preview preset's Wd 9 and asks for tyre weights x1.4 of the tuned ones
-# (3.5, 3.5, 1.4, 1.4), to hold the front tyre force (docs/control.md, "The actuation
-# delay": tuned on seeds 10-11 at tau_c = 2.5 ms; x1.8 was the choice at 5 ms).
-PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, tire=(3.5, 3.5, 1.4, 1.4))
+# keeps the preview preset's Wd 9 and asks for tyre weights x1.8 of the tuned ones
+# (4.5, 4.5, 1.8, 1.8), to hold the front tyre force (docs/control.md, tuned on seeds 10-11
+# at the default tau_c = 5 ms; at tau_c = 2.5 ms x1.4 is the choice: "The actuation delay").
+PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, tire=(4.5, 4.5, 1.8, 1.8))
 PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
 PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
            "preview-sensor": PREVIEW_SENSOR_SETTINGS}

@@ -34,6 +34,7 @@ import json
 import sys
 
 from controller.realtime import LOOP_PRIORITY, PLANT_PRIORITY, SOLVER_PRIORITY
+from dbc.timing import ACTUATION_DELAY, DEADLINE
 
 
 def _config(args: argparse.Namespace):
@@ -149,10 +150,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--actuation-delay", type=float, default=None, metavar="S",
                    help="s, the loop's actuation delay tau_c: the plant applies command n at "
                         "t_n + S, the daemon's timing.actuation_delay (its MPC is designed for "
-                        "it); default the daemon's (dbc/timing.py, 0.0025)")
+                        f"it); default the daemon's (dbc/timing.py, {ACTUATION_DELAY:g})")
     p.add_argument("--deadline", type=float, default=None, metavar="S",
                    help="s, the daemon's timing.deadline (below --actuation-delay); default "
-                        "the daemon's (0.002)")
+                        f"the daemon's ({DEADLINE:g})")
     p.add_argument("--slip-after-ms", type=float, default=5.0,
                    help="the plant re-bases its clock on an instant later than this (default 5 "
                         "ms = one period; -1: never, catch up in a burst)")

@@ -24,8 +24,8 @@ from hil.soak.probes import MemorySampler, SolverKiller
 
 # The daemon's config in a socketcan soak (unless --config is given): kernel acceptance filters
 # (not woken for DamperStatus), and states are answered up to 45 ms (9 cycles) after arrival
-# (older than the 2 ms deadline: at once, with the passive deadline-miss fallback) instead of
-# being skipped from 2 ms on: on a machine that stalls the rig for a few cycles (User-Mode
+# (older than the deadline: at once, with the passive deadline-miss fallback) instead of
+# being skipped from the deadline on: on a machine that stalls the rig for a few cycles (User-Mode
 # Linux on a shared host) every state is still answered, and 9 cycles + the deadline stay
 # below the ALIAS_CYCLES match window of the plant and the audit (dbc/sequence.py), beyond
 # which the 4-bit sequence aliases.

@@ -91,7 +91,7 @@ def test_deadline_must_precede_the_actuation_instant():
 
 
 def test_actuation_timing_agrees_across_daemon_plant_mpc_and_offline_loop():
-    """Time-triggered actuation: one tau_c (dbc/timing.py, 2.5 ms) in every part that assumes
+    """Time-triggered actuation: one tau_c (dbc/timing.py, 5 ms) in every part that assumes
     it: the daemon, the plant node, the MPC, the baselines' delay models, the offline loop and
     the campaign runs."""
     import inspect
@@ -115,15 +115,15 @@ def test_actuation_timing_agrees_across_daemon_plant_mpc_and_offline_loop():
     sh_tau = inspect.signature(ShAddController).parameters["tau_c"].default
     lq_tau = inspect.signature(ClippedLqController).parameters["tau_c"].default
     assert cfg.timing.actuation_delay == node.tau_c == MpcSettings().tau_c == offline_tau \
-        == sh_tau == lq_tau == TAU_C == ACTUATION_DELAY == 0.0025
+        == sh_tau == lq_tau == TAU_C == ACTUATION_DELAY == 0.005
     assert cfg.timing.period == node.period == MpcSettings().ts == CYCLE
     mpc = make_controller("mpc", load_params(), None)
     info = controller_timing(mpc)
-    assert info == {"ts": 0.005, "tau_c": 0.0025}
+    assert info == {"ts": 0.005, "tau_c": 0.005}
     assert timing_mismatch(cfg, info) == ""
-    other = load_config(None, {"timing": {"actuation_delay": 0.005, "deadline": 0.004,
+    other = load_config(None, {"timing": {"actuation_delay": 0.0025, "deadline": 0.002,
                                           "deadline_margin": 0.0005}})
-    assert "timing.actuation_delay = 0.005 s" in timing_mismatch(other, info)
+    assert "timing.actuation_delay = 0.0025 s" in timing_mismatch(other, info)
 
 
 def test_max_state_age_defaults_to_the_deadline_and_cannot_reach_the_sequence_wrap():
@@ -131,11 +131,11 @@ def test_max_state_age_defaults_to_the_deadline_and_cannot_reach_the_sequence_wr
     cfg = load_config(None)
     assert cfg.timing.max_state_age is None and cfg.timing.state_age_limit == cfg.timing.deadline
     assert load_config(None, {"timing": {"max_state_age": 0.065}}).timing.state_age_limit == 0.065
-    # 0.068 + the 2 ms deadline reaches 14 periods (0.070 s)
-    assert load_config(None, {"timing": {"max_state_age": 0.0679}}).timing.state_age_limit \
-        == 0.0679
-    with pytest.raises(ConfigError, match=r"c\.yaml: timing\.max_state_age \(0\.068 s\)"):
-        config_from_dict({"timing": {"max_state_age": 0.068}}, "c.yaml")
+    # 0.066 + the 4 ms deadline reaches 14 periods (0.070 s)
+    assert load_config(None, {"timing": {"max_state_age": 0.0659}}).timing.state_age_limit \
+        == 0.0659
+    with pytest.raises(ConfigError, match=r"c\.yaml: timing\.max_state_age \(0\.066 s\)"):
+        config_from_dict({"timing": {"max_state_age": 0.066}}, "c.yaml")
     ok = config_from_dict({"timing": {"max_state_age": 1.0},
                            "testing": {"lockstep_plant": True}}, "c.yaml")
     assert ok.timing.state_age_limit == 1.0

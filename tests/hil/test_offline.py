@@ -90,12 +90,12 @@ def test_registry():
 
 def test_a_one_millisecond_grid_works_and_agrees():
     """dt_ctrl = 5 ms is 5 samples of a 1 ms grid: one sample per RK4 step (sub=1); tau_c a
-    whole number of ms (the default 2.5 ms is not, and says so)."""
+    whole number of ms there (2.5 ms is not, and says so)."""
     ctrl = PassiveController.from_params(P)
     with pytest.raises(ValueError, match="tau_c = 0.0025 s is not a whole multiple"):
-        run_closed_loop(P, bump(dt=0.001), ctrl)
-    a = run_closed_loop(P, bump(dt=0.001), ctrl, tau_c=0.005)
-    b = run_closed_loop(P, bump(), ctrl, tau_c=0.005)
+        run_closed_loop(P, bump(dt=0.001), ctrl, tau_c=0.0025)
+    a = run_closed_loop(P, bump(dt=0.001), ctrl)
+    b = run_closed_loop(P, bump(), ctrl)
     def rms(x):
         return float(np.sqrt(np.mean(x ** 2)))
     assert rms(a.cab_acc[:, 2]) == pytest.approx(rms(b.cab_acc[:, 2]), rel=0.02)
