@@ -70,12 +70,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="on: the source also sends a road preview profile (RoadPreview1..4, "
                         "11 points per track) after every 40th state, 5 Hz as the plant node "
                         "does (default off)")
+    p.add_argument("--timing", choices=("default", "fast", "both"), default="default",
+                   help="the loop's timing: default (dbc.timing.DEFAULT_TIMING), fast "
+                        "(FAST_TIMING: tau_c 2.5 ms, deadline 2 ms, solver budget 1 ms), or "
+                        "both side by side (default: default)")
     p.add_argument("--pin", choices=("off", "on", "both"), default="off",
                    help="on: the loop and its solver on the last CPU (realtime.cpu_affinity, "
                         "worker_cpu_affinity), the state source on the first (default off)")
 
 
 PREVIEW_EVERY = 40  # states between road preview profiles (200 ms, the DBC's cycle)
+FAST_TIME_BUDGET = 0.001  # s, the solver budget under FAST_TIMING (its send time is 1.5 ms)
+
+
+def timing_overrides(timing: str) -> dict[str, dict]:
+    """The daemon config sections of ``timing`` ('default' or 'fast', dbc/timing.py)."""
+    from dbc.timing import FAST_TIMING
+
+    if timing == "default":
+        return {}
+    if timing == "fast":
+        return {"timing": FAST_TIMING.section(),
+                "controller": {"time_budget": FAST_TIME_BUDGET}}
+    raise ValueError(f"bench loop: timing must be 'default' or 'fast', got {timing!r}")
 
 
 def _states(n: int, codec, preview: bool = False) -> list[list[can.Message]]:
@@ -294,12 +311,12 @@ def _pct(x) -> dict:
 def run_case(controller: str, fifo: bool, seconds: float, priority: int, interface: str,
              channel: str | None, speculative: bool = True, executor: str = "process",
              source: str = "thread", busy_poll: float = 0.0, backend: str = "raw",
-             pin: bool = False, preview: bool = False) -> dict:
+             pin: bool = False, preview: bool = False, timing: str = "default") -> dict:
     """One case. ``source`` thread: the state source is a thread of this process on
     ``interface`` (virtual: shares the daemon's GIL); process: its own process, connected
     to the daemon by a socket pair (SocketPairBus). ``backend``: socketcan back end of both
     buses (raw: dbc.rawcan.RawCanBus, python-can: SocketcanBus). ``pin``: source and daemon
-    on CPUs of their own (``pin_cpus``; ignored with one CPU)."""
+    on CPUs of their own (``pin_cpus``; ignored with one CPU). ``timing``: timing_overrides."""
     from controller.daemon.config import load_config
     from controller.daemon.logs import JsonLog
     from controller.daemon.loop import ControlLoop
@@ -313,11 +330,12 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     rt: dict = {"sched_fifo": fifo, "priority": priority, "busy_poll": busy_poll}
     if cpus is not None:
         rt.update(cpu_affinity=[cpus[1]], worker_cpu_affinity=[cpus[1]])
+    tm = timing_overrides(timing)
     cfg = load_config(None, {
         "bus": {"interface": interface, "channel": ch, "backend": backend},
-        "controller": {"name": controller, "executor": executor},
+        "controller": {"name": controller, "executor": executor, **tm.get("controller", {})},
         "realtime": rt,
-        "timing": {"speculative_request": speculative},
+        "timing": {"speculative_request": speculative, **tm.get("timing", {})},
         "observability": {"metrics_port": 0, "systemd_notify": False},
     })
     n = int(round(seconds / 0.005))
@@ -357,6 +375,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     fb = np.array([r[1] - r[4] for r in recs if r[-1] == "deadline"])
     return {
         "controller": controller, "sched_fifo_requested": fifo, "speculative": speculative,
+        "timing": timing, "actuation_delay_ms": cfg.timing.actuation_delay * 1e3,
         "executor": summary.get("executor", executor), "source": source, "preview": preview,
         "preview_counts": summary.get("preview", {}),
         **_transport(source, interface, backend, cpus), "busy_poll_ms": busy_poll * 1e3,
@@ -450,6 +469,8 @@ def run(args: argparse.Namespace) -> dict:
     floor = getattr(args, "floor", "on") == "on"
     previews = {"both": (False, True), "on": (True,), "off": (False,)}[
         getattr(args, "preview", "off")]
+    t_arg = getattr(args, "timing", "default")
+    timings = ("default", "fast") if t_arg == "both" else (t_arg,)
     cases = []
     for fifo in fifos:
         if floor:  # the machine's floor first, for every source / pinning / back end of the block
@@ -467,17 +488,19 @@ def run(args: argparse.Namespace) -> dict:
                         continue
                     for srck in sources:
                         for bp, pn in itertools.product(polls, pins):
-                            for be, pv in itertools.product(
-                                    backends if srck == "thread" else backends[:1], previews):
+                            for be, pv, tm in itertools.product(
+                                    backends if srck == "thread" else backends[:1], previews,
+                                    timings):
                                 cases.append(run_case(name, fifo, args.seconds, args.priority,
                                                       args.interface, args.channel, spec, ex,
-                                                      srck, bp, be, pn, pv))
+                                                      srck, bp, be, pn, pv, tm))
     report = {"seconds": args.seconds, "interface": args.interface, "cases": cases,
               "machine": f"{os.cpu_count()} CPUs, {os.uname().sysname} {os.uname().release}",
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     def key(c):
         return (c["sched_fifo_requested"], c["speculative"], c["source"], c["busy_poll_ms"],
-                c["backend"], bool(c.get("pinned")), c.get("preview", False))
+                c["backend"], bool(c.get("pinned")), c.get("preview", False),
+                c.get("timing", "default"))
 
     def floor_key(c, pipe):
         return (c["sched_fifo_requested"], c["source"], c["backend"], bool(c.get("pinned")),
@@ -518,7 +541,9 @@ def format_report(r: dict) -> str:
                      + (f", pinned: source CPU {c['pinned']['source_cpu']}, daemon CPU "
                         f"{c['pinned']['daemon_cpu']}" if c.get("pinned") else "")
                      + (f", road preview 5 Hz ({c['preview_counts'].get('profiles', 0)} "
-                        "profiles)" if c.get("preview") else ""))
+                        "profiles)" if c.get("preview") else "")
+                     + (f", timing {c['timing']} (tau_c {c['actuation_delay_ms']:g} ms)"
+                        if c.get("timing", "default") != "default" else ""))
         for what in ("latency", "latency_from_source", "latency_solved", "receive",
                      "source_burst", "pickup",
                      "pickup_read", "decode", "cycle", "cycle_pre", "roundtrip", "cycle_post",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+import pytest
+
 from hil.benchmarks import loop as bench
 
 
@@ -63,8 +65,6 @@ def test_bench_loop_pin_puts_the_loop_and_the_source_on_cpus_of_their_own():
     last CPU as its affinity and the source (its own process) ran on the first."""
     import os
 
-    import pytest
-
     cpus = bench.pin_cpus()
     if cpus is None:
         pytest.skip(f"--pin needs two CPUs, this one may use {sorted(os.sched_getaffinity(0))}")
@@ -95,3 +95,27 @@ def test_bench_loop_preview_both_runs_each_case_with_and_without_profiles():
     assert on["preview_counts"].get("profiles") == 3 and not off["preview_counts"]
     assert "latency_p99_vs_passive" not in on  # its own passive baseline is itself
     assert "road preview 5 Hz (3 profiles)" in bench.format_report(report)
+
+
+def test_bench_loop_timing_both_runs_the_default_and_the_fast_timing():
+    """--timing both: each case at dbc.timing's default and at FAST_TIMING (the daemon's
+    deadline and actuation delay, and its solver budget), each against its own passive."""
+    from dbc.timing import DEFAULT_TIMING, FAST_TIMING
+
+    args = argparse.Namespace(seconds=0.3, controllers="passive,constant", fifo="off",
+                              priority=50, floor="off", interface="virtual", channel=None,
+                              speculative="on", timing="both")
+    report = bench.run(args)
+    got = {(c["controller"], c["timing"]): c for c in report["cases"]}
+    assert set(got) == {(n, t) for n in ("passive", "constant") for t in ("default", "fast")}
+    for name in ("passive", "constant"):
+        d, f = got[name, "default"], got[name, "fast"]
+        assert d["deadline_ms"] == 1e3 * DEFAULT_TIMING.deadline
+        assert d["actuation_delay_ms"] == 1e3 * DEFAULT_TIMING.actuation_delay
+        assert f["deadline_ms"] == 1e3 * FAST_TIMING.deadline
+        assert f["actuation_delay_ms"] == 1e3 * FAST_TIMING.actuation_delay
+        assert 0 < f["cycles"] <= f["states_sent"]
+    assert "timing fast (tau_c 2.5 ms)" in bench.format_report(report)
+    assert bench.timing_overrides("fast")["controller"]["time_budget"] == bench.FAST_TIME_BUDGET
+    with pytest.raises(ValueError, match="timing must be"):
+        bench.timing_overrides("slow")
