@@ -7,6 +7,7 @@ virtual bus; vcan: a short soak on a kernel vcan0, judged against the stall cana
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from hil import soak as S
 from hil.faults import fault_from_dict
 from hil.stall_canary import StallCanary
 from tests.conftest import require_vcan
+from tests.hil.vcan_judging import machine_judged
 
 STUCK = {"kind": "sensor_stuck", "channel": "height_fl", "start": 2.0, "stop": 2.3}
 DROPOUT = {"kind": "sensor_dropout", "channel": "chassis_acc_rr", "start": 3.0, "stop": 3.1}
@@ -111,12 +113,15 @@ def test_soak_cli_estimator_choices_are_the_soaks():
     assert r.returncode == 2 and "--estimator" in r.stderr
 
 
-def _soak(tmp_path, *extra: str, duration: str = "6s") -> tuple[int, dict]:
+def _soak(tmp_path, *extra: str, duration: str = "6s", canary: StallCanary | None = None
+          ) -> tuple[int, dict]:
+    """The in-process soak on sensor frames; ``canary``: a StallCanary started around it."""
     log = tmp_path / "soak.log"
-    r = subprocess.run([sys.executable, "-m", "hil", "soak", "--interface", "virtual",
-                        "--duration", duration, "--segment", "2", "--controller", "sh-add",
-                        "--warmup", "1s", "--estimator", "kalman", "--log", str(log), "--json",
-                        *extra], capture_output=True, text=True, timeout=240)
+    argv = [sys.executable, "-m", "hil", "soak", "--interface", "virtual", "--duration",
+            duration, "--segment", "2", "--controller", "sh-add", "--warmup", "1s",
+            "--estimator", "kalman", "--log", str(log), "--json", *extra]
+    with canary if canary is not None else contextlib.nullcontext():
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=240)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     rep = json.loads(r.stdout)
     assert r.returncode == (0 if rep["verdict"]["ok"] else 1)
@@ -174,7 +179,8 @@ def test_quick_soak_with_sensor_faults_detects_names_and_leaves_them_behind(tmp_
     a command beyond its own skips), and is ACTIVE again after each."""
     sched = tmp_path / "faults.yaml"
     sched.write_text(yaml.safe_dump({"faults": [STUCK, DROPOUT]}))
-    _, rep = _soak(tmp_path, "--faults", str(sched))
+    canary = StallCanary(tmp_path / "canary.json")
+    _, rep = _soak(tmp_path, "--faults", str(sched), canary=canary)
     _check_sensor_plant(rep)
     assert "injector" not in rep  # sensor faults only: no bus proxy
     stuck, drop = rep["sensor_faults"]
@@ -182,8 +188,12 @@ def test_quick_soak_with_sensor_faults_detects_names_and_leaves_them_behind(tmp_
     assert set(stuck["detected"]) == {"height_fl/stuck"}, stuck
     assert set(drop["detected"]) == {"chassis_acc_rr/dropout"}, drop
     assert 0 < drop["detected"]["chassis_acc_rr/dropout"] <= 20
-    for f in (stuck, drop):
-        assert f["resumed_after_s"] is not None and f["resumed_after_s"] < 1.0, f
+    # back to ACTIVE within 1 s of each fault: timing, judged against the stall canary (the
+    # in-process rig answers nothing in time while the machine stops: all deadline misses)
+    t0 = rep["plant"]["wall_start"]
+    with machine_judged(canary.report, t0, t0 + rep["plant"]["wall_s"]):
+        for f in (stuck, drop):
+            assert f["resumed_after_s"] is not None and f["resumed_after_s"] < 1.0, f
     d = rep["daemon"]
     assert d["input_faults"]["sensor_stuck"] == stuck["detected"]["height_fl/stuck"]
     # the states found faulty and those after them while the estimate settled (not answered)
@@ -213,7 +223,6 @@ def test_short_soak_on_sensor_frames_on_vcan0_passes_its_verdict(tmp_path):
     own processes): the plant sends the sensor frames, the daemon estimates; nothing active at
     the true velocity and no sensor found faulty (behaviour: strict); the verdict judged
     against the stall canary as the CI soak's (tests/hil/test_hil_vcan.py)."""
-    from tests.hil.vcan_judging import machine_judged
     from tests.hil.vcan_rig import CLI, UML, soak_timing_args
 
     require_vcan("vcan0")
