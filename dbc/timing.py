@@ -8,11 +8,12 @@ the plant node (hil/plant_config.py) and the offline loop's runs (hil/campaign/r
 
 The default is the thesis's: tau_c = Ts (Appendix B, a whole period for the answer) with the
 command on the bus 4 ms after the state. The Python daemon needs it: on the 2-vCPU reference
-machine its state-to-command latency (`truck-hil bench loop`, SCHED_FIFO, solver process) is
-p50 1.6-1.9 ms for mpc-daqp and mpc-preview, so FAST_TIMING's 1.5 ms send time made 70-97 %
-of the cycles deadline fallbacks, against 1 and 8 in 4000 at the default (docs/daemon.md,
-"Timing defaults"). FAST_TIMING (tau_c = Ts/2) is for loops that answer within its 1.5 ms
-at p99; docs/control.md, "The actuation delay", has what it buys in comfort.
+machine (`truck-hil bench loop --timing both`, SCHED_FIFO, solver process) FAST_TIMING's
+1.5 ms send time made 2-8 % of the cycles of mpc-daqp and mpc-preview deadline fallbacks on a
+quiet machine and 70-95 % on a loaded one, against at most 8 in 4000 at the default
+(docs/daemon.md, "Timing defaults"). FAST_TIMING (tau_c = Ts/2) is for loops that answer
+within its 1.5 ms at p99 (there, the generated C); docs/control.md, "The actuation delay",
+has what it buys in comfort.
 """
 
 from __future__ import annotations
