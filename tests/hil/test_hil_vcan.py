@@ -14,7 +14,7 @@ the suite; CI runs them there).
 
 Timing bounds (environment: User-Mode Linux 6.1 on a 2-vCPU Firecracker guest, one UML CPU,
 ~8-21 us per syscall, a shared host; see docs/soak.md): every matched command is on the bus
-within the daemon's 2 ms deadline (+ 2 ms tolerance for the UML scheduler) or is a marked
+within the daemon's 4 ms deadline (+ 2 ms tolerance for the UML scheduler) or is a marked
 fallback; the first second after start is warm-up and is not measured.
 """
 

@@ -3,10 +3,9 @@
 ``Rig`` starts each process at a deployment's real-time priority, writes the daemon's config
 (``daemon_config``: the rig's base under the test's sections) and kills everything at the end.
 Inside User-Mode Linux (``UML``) it runs the loop at the thesis's timing (``RIG_TIMING``,
-dbc.timing.THESIS_TIMING): there every syscall costs ~21 us and the daemon's own answer to a
-skyhook state can take longer than the default's 1.5 ms send time (docs/soak.md, "The rig's
-timing inside UML"), so the default timing (tau_c 2.5 ms, deadline 2 ms) is a figure of the
-host's bench (docs/daemon.md), not of UML. On a native vcan it runs the defaults.
+dbc.timing.THESIS_TIMING) whatever the default: there every syscall costs ~21 us and the
+daemon's own answer to a skyhook state can take longer than a faster timing's 1.5 ms send time
+(docs/soak.md, "The rig's timing inside UML"). On a native vcan it runs the defaults.
 
 Used by tests/hil/test_hil_vcan.py, tests/hil/test_soak_sensors.py and the daemon's vcan
 fuzz tests.
@@ -184,7 +183,7 @@ def soak_timing_args() -> list[str]:
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
     """The test's daemon config over the rig's base (as the soak's, hil/soak/runner.py): states are
     answered up to 45 ms old (with the passive deadline-miss fallback when late) instead of
-    skipped from the 2 ms deadline on, so the UML scheduler's stalls do not leave cycles
+    skipped from the deadline on, so the UML scheduler's stalls do not leave cycles
     unanswered; kernel receive filters unless the test counts foreign frames."""
     base: dict = {"timing": {"max_state_age": MAX_STATE_AGE}}
     if filters:
