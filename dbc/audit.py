@@ -2,7 +2,7 @@
 
 A command answers the most recent *completed* state cycle whose sequence number (0..14) equals
 its ``state_seq`` and that completed before the command (bus timestamps). With a 5 ms cycle
-and a deadline inside it (the daemon's: 2 ms) a valid answer is always to the newest state, so
+and a deadline inside it (the daemon's: 4 ms) a valid answer is always to the newest state, so
 the 15-value sequence space leaves a 70 ms margin before an answer could be attributed to the
 wrong cycle; a command whose matched state is older than ``max_age`` (default 10 cycles) is
 reported unmatched instead.

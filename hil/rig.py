@@ -159,9 +159,9 @@ ANSWER_WAIT_S = 0.003  # s the demo's plant node waits for a state's answer (Nod
 # emulated truck keeps real time first
 RECORDER_RT_PRIORITY = RECORDER_PRIORITY
 PLANT_RT_PRIORITY = PLANT_PRIORITY
-# The real-time in-process rig's loop timing: the thesis's (dbc.timing.THESIS_TIMING), not the
-# wire's default. Plant node, daemon loop and recorder share one process and its GIL, so the
-# daemon's own latency is that of three threads, which can exceed the default's 1.5 ms send
+# The real-time in-process rig's loop timing: the thesis's (dbc.timing.THESIS_TIMING) whatever
+# the default. Plant node, daemon loop and recorder share one process and its GIL, so the
+# daemon's own latency is that of three threads, which exceeded a faster timing's 1.5 ms send
 # time (measured: docs/hil.md). The daemon designs its MPC for this delay.
 SHARED_PROCESS_TIMING = THESIS_TIMING.section()
 
