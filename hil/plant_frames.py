@@ -72,6 +72,10 @@ class SensorFrames:
         self.readings: list[np.ndarray] = []  # the readings as sent, one row per cycle
         self._speed_counter = -1
         self.pushed = -1  # the plant sample the stream was fed last
+        # the samples pushed since the last frame (states, excitation rows): their true
+        # signals are computed in one vectorised call when the frame is read, since one call
+        # costs about as much for a cycle's samples as for one (the plant's 5 ms budget)
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         sp = sensors if sensors is not None else load_sensors()
         self.model = model = SensorModel.from_params(sp)
         where = sp.source_file or "sensors"
@@ -98,15 +102,25 @@ class SensorFrames:
             raise NodeConfigError(str(exc_)) from None
 
     def push(self, k: int, s: np.ndarray) -> None:
-        """Plant state s at sample k (an integration point): feed the sensors' low-pass."""
+        """Plant state s at sample k (an integration point): queue it for the sensors'
+        low-pass (fed at the next :meth:`frames`, in order)."""
         if self.pushed == k:
             return
-        self._stream.push(true_signals(self.plant, s[None], self.exc_rows[k][None],
-                                       self._signal_rows)[0])
+        self._pending.append((np.array(s, dtype=float), np.array(self.exc_rows[k])))
         self.pushed = k
+
+    def _feed(self) -> None:
+        """Feed the queued samples' true signals (Eq. S.0-S.2) to the low-pass, in order."""
+        if not self._pending:
+            return
+        states, rows = zip(*self._pending, strict=True)
+        self._pending.clear()
+        for x in true_signals(self.plant, np.stack(states), np.stack(rows), self._signal_rows):
+            self._stream.push(x)
 
     def frames(self, n: int, t_sim: float) -> list[can.Message]:
         """Cycle n (simulated time t_sim): one frame of readings, the faults, the frames."""
+        self._feed()
         new_speed = self._stream.frame % int(self.model.hold[SPEED]) == 0
         readings = self._stream.read()
         drop: frozenset[str] = frozenset()

@@ -18,6 +18,9 @@ cannot see. It is never late because of the daemon or its solver, which run belo
 checks of the daemon's own timing judge it against this canary: what the daemon lost to the
 rest of the machine is not the daemon's lateness.
 
+The same process at SCHED_OTHER (:func:`load_canary`, priority 0) also sees a busy machine:
+it judges a rig that itself runs at SCHED_OTHER.
+
     python -m hil.stall_canary OUT.json [--period 0.002] [--priority N]
 
 runs until SIGTERM / SIGINT, then writes its report to OUT.json (``StallCanary`` does this for
@@ -59,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - runs as it
     stop = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.append(1))
-    fifo = set_fifo(a.priority) is None
+    fifo = a.priority > 0 and set_fifo(a.priority) is None  # 0: SCHED_OTHER (load_canary)
     t0 = time.monotonic()
     wall0 = time.time() - t0
     t_next = t0 + a.period
@@ -107,6 +110,7 @@ class CanaryReport:
     late_sum_ms: float
     late: list[tuple[float, float]] = field(default_factory=list)
     period_s: float = PERIOD_S
+    priority: int = PRIORITY  # 0: the load canary at SCHED_OTHER
 
     def stalls(self, t0: float = 0.0, t1: float = float("inf")) -> list[tuple[float, float]]:
         """Late wake-ups (wall s, ms) within [t0, t1]."""
@@ -157,7 +161,9 @@ class CanaryReport:
 
     def describe(self) -> str:
         worst = sorted(self.late, key=lambda x: -x[1])[:3]
-        return (f"stall canary (SCHED_FIFO {'yes' if self.sched_fifo else 'no'}, "
+        what = "load canary (SCHED_OTHER" if self.priority == 0 else (
+            f"stall canary (SCHED_FIFO {'yes' if self.sched_fifo else 'no'}")
+        return (f"{what}, "
                 f"{self.wakeups} wake-ups): latest {self.late_max_ms:.1f} ms, "
                 f"{self.late_sum_ms:.0f} ms lost in {len(self.late)} late wake-ups, worst at "
                 + ", ".join(f"{t:.2f} ({ms:.1f} ms)" for t, ms in worst))
@@ -193,13 +199,23 @@ class StallCanary:
             d = json.loads(self.out.read_text())
             self.report = CanaryReport(d["sched_fifo"], d["wall_start"], d["wall_end"],
                                        d["wakeups"], d["late_max_ms"], d["late_sum_ms"],
-                                       [tuple(x) for x in d["late"]], d["period_s"])
+                                       [tuple(x) for x in d["late"]], d["period_s"],
+                                       d["priority"])
 
 
 def contention_canary(out: Path, period: float = PERIOD_S) -> StallCanary:
     """The canary right above the daemon's control loop (module docstring): its lost time in
     a window is what everything above the daemon took from it there."""
     return StallCanary(out, period, CONTENTION_CANARY_PRIORITY)
+
+
+def load_canary(out: Path, period: float = PERIOD_S) -> StallCanary:
+    """The canary at SCHED_OTHER, the class of a rig that runs without real-time priorities
+    (the in-process quick soak): late when the machine stops and also when other work holds
+    the CPUs at that class (a busy machine), which a SCHED_FIFO canary cannot see. Judge only
+    such a rig against it: at SCHED_OTHER it is late for the rig's own load too, once that
+    load needs every CPU."""
+    return StallCanary(out, period, 0)
 
 
 class Canaries:

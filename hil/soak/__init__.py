@@ -89,7 +89,7 @@ from hil.soak.probes import (
     solver_pids,
 )
 from hil.soak.processes import (
-    DAEMON_SOCKETCAN_YAML,
+    DAEMON_SOCKETCAN,
     MALLOC_ENV,
     rig_env,
     start_lean_recorder,
@@ -119,7 +119,7 @@ from hil.soak.verdict import (
 )
 
 __all__ = [
-    "DAEMON_SOCKETCAN_YAML",
+    "DAEMON_SOCKETCAN",
     "ESTIMATORS",
     "EXIT_BUS",
     "EXIT_INPUT",

@@ -29,14 +29,23 @@ from hil.soak.probes import MemorySampler, SolverKiller
 # Linux on a shared host) every state is still answered, and 9 cycles + the deadline stay
 # below the ALIAS_CYCLES match window of the plant and the audit (dbc/sequence.py), beyond
 # which the 4-bit sequence aliases.
-DAEMON_SOCKETCAN_YAML = "bus:\n  filter_pgns: true\ntiming:\n  max_state_age: 0.045\n"
+DAEMON_SOCKETCAN: dict[str, dict[str, Any]] = {"bus": {"filter_pgns": True},
+                                               "timing": {"max_state_age": 0.045}}
 
 
-def timing_yaml(cfg: SoakConfig) -> str:
-    """The ``timing`` keys the soak sets on the daemon (indented under the YAML's ``timing:``
-    that ends DAEMON_SOCKETCAN_YAML's section), '' for the defaults."""
-    keys = (("actuation_delay", cfg.actuation_delay), ("deadline", cfg.deadline))
-    return "".join(f"  {k}: {v!r}\n" for k, v in keys if v is not None)
+def daemon_yaml(cfg: SoakConfig) -> str:
+    """The daemon config YAML the soak writes ('' when the daemon runs its defaults):
+    DAEMON_SOCKETCAN on socketcan, with the ``timing`` keys the soak sets (--actuation-delay,
+    --deadline) merged into its ``timing`` section."""
+    import yaml
+
+    doc: dict[str, dict[str, Any]] = ({k: dict(v) for k, v in DAEMON_SOCKETCAN.items()}
+                                      if cfg.interface == "socketcan" else {})
+    keys = {k: v for k, v in (("actuation_delay", cfg.actuation_delay),
+                              ("deadline", cfg.deadline)) if v is not None}
+    if keys:
+        doc.setdefault("timing", {}).update(keys)
+    return yaml.safe_dump(doc, sort_keys=False) if doc else ""
 
 
 # glibc malloc: no heap trimming and no mmap for mid-sized arrays, so a process does not hand
@@ -150,11 +159,10 @@ class ProcessRig:
                            str(self.summaries["daemon"])]
         if cfg.daemon_config:
             argv += ["--config", cfg.daemon_config]
-        elif cfg.interface == "socketcan" or timing_yaml(cfg):
+        elif text := daemon_yaml(cfg):
             # kernel acceptance filters: the daemon is not woken for DamperStatus frames
             dcfg = self.workdir / "daemon.yaml"
-            base = DAEMON_SOCKETCAN_YAML if cfg.interface == "socketcan" else "timing:\n"
-            dcfg.write_text(base + timing_yaml(cfg))
+            dcfg.write_text(text)
             argv += ["--config", str(dcfg)]
         if cfg.rt:
             argv += ["--sched-fifo"]

@@ -59,7 +59,7 @@ from tests.hil.vcan_rig import (
     RIG_TIMING,
     UML,
     Rig,
-    soak_timing_args,
+    soak_rig_args,
 )
 
 pytestmark = pytest.mark.vcan
@@ -408,7 +408,9 @@ def test_sigkill_of_the_daemon_plant_falls_back_within_its_timeout(rig):
     applied_never_active(plant)
     assert aud.summary["non_passive"] == 0, f"{aud.summary['violations']}{_env(plant)}"
     assert "SHUTDOWN" not in aud.summary["modes"]  # killed: no goodbye frame
-    assert plant["actuation"].get("failsafe", 0) > 100
+    # how many instants the plant ran after the kill is timing (finish_plant waits 3.5 s)
+    with machine_judged(canary.report, t_kill, t_kill + 3.5):
+        assert plant["actuation"].get("failsafe", 0) > 100, plant["actuation"]
     last_cmd = _last_command_before(rig.log, t_kill + 1.0)
     st = [(t, m) for t, m in _damper_status(rig.log) if t > last_cmd]
     first_fs = next(t for t, m in st if m == DamperMode.FAILSAFE_TIMEOUT)
@@ -474,9 +476,11 @@ def short_soak(tmp_path_factory):
     # inside UML the daemon runs the generated C MPC (docs/soak.md: the Python MPC and its
     # solver process do not fit UML's one CPU beside the plant); elsewhere the Python MPC
     ctrl = "mpc-c" if UML else "mpc"
+    # at the rig's real-time ladder (soak_rig_args: --rt), as every rig process: at normal
+    # priority the plant's clock slips whatever the canary sees
     with StallCanary(tmp / "canary.json") as canary:
         r = subprocess.run(CLI + ["soak", "--duration", dur, "--controller", ctrl, "--log",
-                                  str(log), "--json", *soak_timing_args()],
+                                  str(log), "--json", *soak_rig_args()],
                            capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     return r.returncode, json.loads(r.stdout), log, canary.report
@@ -522,7 +526,8 @@ def test_soak_with_solver_kills_restarts_the_solver_and_stays_passive(tmp_path):
     # 2026-12-13 11:05), 3.9-21.9 s when each restart spawned a fresh interpreter: each kill
     # gets 15 s for MPC to come back
     r = subprocess.run(CLI + ["soak", "--duration", "55s", "--warmup", "5s", "--controller",
-                              ctrl, "--kill-solver-every", "15s", "--log", str(log), "--json"],
+                              ctrl, "--kill-solver-every", "15s", "--log", str(log), "--json",
+                              *soak_rig_args()],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     rep = json.loads(r.stdout)

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import sys
 
+import yaml
+
 from controller.realtime import FAULTS_PRIORITY
-from hil.soak import DAEMON_SOCKETCAN_YAML, SoakConfig
+from hil.soak import DAEMON_SOCKETCAN, SoakConfig
 from hil.soak.processes import ProcessRig
 
 
@@ -24,7 +26,7 @@ def test_the_daemon_gets_the_socketcan_config_unless_one_is_given(tmp_path):
     argv = _rig(tmp_path, rt=True, estimator="kalman").daemon_argv()
     assert argv[argv.index("controller") + 1:][:4] == ["--interface", "socketcan",
                                                        "--channel", "vcan0"]
-    assert (tmp_path / "daemon.yaml").read_text() == DAEMON_SOCKETCAN_YAML
+    assert yaml.safe_load((tmp_path / "daemon.yaml").read_text()) == DAEMON_SOCKETCAN
     assert _option(argv, "--config") == str(tmp_path / "daemon.yaml")
     assert "--sched-fifo" in argv and _option(argv, "--estimator") == "kalman"
     assert _option(argv, "--summary-json") == str(tmp_path / "daemon.json")
@@ -94,8 +96,6 @@ def test_the_soak_timing_reaches_the_plant_and_the_daemon(tmp_path):
     """--actuation-delay / --deadline: the plant's tau_c and the daemon's timing keys, in the
     YAML the daemon loads (under the socketcan config's timing section, or alone); the daemon's
     config then loads with them; none of it by default."""
-    import yaml
-
     from controller.daemon.config import load_config
 
     rig = _rig(tmp_path, actuation_delay=0.005, deadline=0.004)
@@ -104,6 +104,10 @@ def test_the_soak_timing_reaches_the_plant_and_the_daemon(tmp_path):
     cfg = load_config(_option(argv, "--config"))
     assert cfg.timing.actuation_delay == 0.005 and cfg.timing.deadline == 0.004
     assert cfg.timing.max_state_age == 0.045 and cfg.bus.filter_pgns
+    assert yaml.safe_load((tmp_path / "daemon.yaml").read_text()) == {
+        "bus": {"filter_pgns": True},
+        "timing": {"max_state_age": 0.045, "actuation_delay": 0.005, "deadline": 0.004}}
+    assert DAEMON_SOCKETCAN["timing"] == {"max_state_age": 0.045}  # merged into a copy
     (tmp_path / "v").mkdir()
     virtual = _rig(tmp_path / "v", interface="virtual", actuation_delay=0.005, deadline=0.004)
     text = (tmp_path / "v" / "daemon.yaml")
@@ -114,4 +118,4 @@ def test_the_soak_timing_reaches_the_plant_and_the_daemon(tmp_path):
     plain = _rig(tmp_path / "d")
     assert "--tau-c" not in plain.plant_argv(False, tmp_path / "ready")
     plain.daemon_argv()
-    assert (tmp_path / "d" / "daemon.yaml").read_text() == DAEMON_SOCKETCAN_YAML
+    assert yaml.safe_load((tmp_path / "d" / "daemon.yaml").read_text()) == DAEMON_SOCKETCAN

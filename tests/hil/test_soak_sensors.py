@@ -17,7 +17,7 @@ import yaml
 
 from hil import soak as S
 from hil.faults import fault_from_dict
-from hil.stall_canary import StallCanary
+from hil.stall_canary import StallCanary, load_canary
 from tests.conftest import require_vcan
 from tests.hil.vcan_judging import machine_judged
 
@@ -179,7 +179,9 @@ def test_quick_soak_with_sensor_faults_detects_names_and_leaves_them_behind(tmp_
     a command beyond its own skips), and is ACTIVE again after each."""
     sched = tmp_path / "faults.yaml"
     sched.write_text(yaml.safe_dump({"faults": [STUCK, DROPOUT]}))
-    canary = StallCanary(tmp_path / "canary.json")
+    # the in-process soak runs at SCHED_OTHER: its timing is judged against a canary at that
+    # class, which a busy machine delays as it delays the soak
+    canary = load_canary(tmp_path / "canary.json")
     _, rep = _soak(tmp_path, "--faults", str(sched), canary=canary)
     _check_sensor_plant(rep)
     assert "injector" not in rep  # sensor faults only: no bus proxy
@@ -188,7 +190,7 @@ def test_quick_soak_with_sensor_faults_detects_names_and_leaves_them_behind(tmp_
     assert set(stuck["detected"]) == {"height_fl/stuck"}, stuck
     assert set(drop["detected"]) == {"chassis_acc_rr/dropout"}, drop
     assert 0 < drop["detected"]["chassis_acc_rr/dropout"] <= 20
-    # back to ACTIVE within 1 s of each fault: timing, judged against the stall canary (the
+    # back to ACTIVE within 1 s of each fault: timing, judged against the canary (the
     # in-process rig answers nothing in time while the machine stops: all deadline misses)
     t0 = rep["plant"]["wall_start"]
     with machine_judged(canary.report, t0, t0 + rep["plant"]["wall_s"]):
@@ -213,7 +215,10 @@ def test_quick_soak_with_sensor_faults_detects_names_and_leaves_them_behind(tmp_
     stuck_first = rep["plant"]["sensor_fault_windows"][0]["n_first"]
     for c in pa["active_commands"]:
         assert stuck_first <= c["state_n"] < stuck_first + 20, c  # monitor: 20 own samples
-    assert rep["verdict"]["ok"], rep["verdict"]["problems"]
+    # what is left of the verdict is timing (the plant's clock slip, cycles left without a
+    # command in a stop): judged against the canary too
+    with machine_judged(canary.report, t0, t0 + rep["plant"]["wall_s"]):
+        assert rep["verdict"]["ok"], rep["verdict"]["problems"]
 
 
 # -- on a kernel vcan0 ----------------------------------------------------------------------------
@@ -223,7 +228,7 @@ def test_short_soak_on_sensor_frames_on_vcan0_passes_its_verdict(tmp_path):
     own processes): the plant sends the sensor frames, the daemon estimates; nothing active at
     the true velocity and no sensor found faulty (behaviour: strict); the verdict judged
     against the stall canary as the CI soak's (tests/hil/test_hil_vcan.py)."""
-    from tests.hil.vcan_rig import CLI, UML, soak_timing_args
+    from tests.hil.vcan_rig import CLI, UML, soak_rig_args
 
     require_vcan("vcan0")
     log = tmp_path / "soak.log"
@@ -231,7 +236,7 @@ def test_short_soak_on_sensor_frames_on_vcan0_passes_its_verdict(tmp_path):
     with StallCanary(tmp_path / "canary.json") as canary:
         r = subprocess.run(CLI + ["soak", "--duration", "12s", "--warmup", "2s", "--controller",
                                   ctrl, "--estimator", "kalman", "--log", str(log), "--json",
-                                  *soak_timing_args()],
+                                  *soak_rig_args()],
                            capture_output=True, text=True, timeout=600)
     assert r.returncode in (0, 1), r.stderr[-3000:]
     rep = json.loads(r.stdout)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
@@ -153,9 +154,41 @@ def test_both_canaries_run_at_their_priorities(tmp_path):
         time.sleep(0.2)
     assert c.machine is not None and c.daemon is not None
     assert c.machine.wakeups > 50 and c.daemon.wakeups > 50
-    import json
 
     assert json.loads((tmp_path / "canary.json").read_text())["priority"] == \
         STALL_CANARY_PRIORITY
     assert json.loads((tmp_path / "contention.json").read_text())["priority"] == \
         CONTENTION_CANARY_PRIORITY
+
+
+def test_the_load_canary_sees_a_busy_machine_that_the_stall_canary_cannot(tmp_path):
+    """Pinned to one CPU beside two busy SCHED_OTHER processes (a busy machine, nothing
+    stopped): the load canary, at that class itself, is late for a share of the time; the stall
+    canary at SCHED_FIFO is not (where permitted)."""
+    import subprocess
+    import sys
+
+    from controller.realtime import fifo_permitted
+    from hil.stall_canary import load_canary
+
+    cpu = max(os.sched_getaffinity(0))
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})  # the children inherit the one CPU
+    spin = "import time\nt = time.monotonic() + 1.0\nwhile time.monotonic() < t: pass\n"
+    try:
+        with load_canary(tmp_path / "l.json") as load, StallCanary(tmp_path / "m.json") as m:
+            time.sleep(0.1)
+            t0 = time.time()
+            busy = [subprocess.Popen([sys.executable, "-c", spin]) for _ in range(2)]
+            for b in busy:
+                assert b.wait(20) == 0
+            t1 = time.time()
+    finally:
+        os.sched_setaffinity(0, before)
+    assert load.report is not None and not load.report.sched_fifo
+    assert json.loads((tmp_path / "l.json").read_text())["priority"] == 0
+    assert load.report.machine_stalled(t0, t1), load.report.describe()
+    assert load.report.describe().startswith("load canary (SCHED_OTHER, ")
+    if fifo_permitted():
+        assert m.report is not None and m.report.sched_fifo
+        assert load.report.stopped_s(t0, t1) > 5 * m.report.stopped_s(t0, t1) + 0.01

@@ -17,6 +17,7 @@ from tests.hil.vcan_judging import (
     check_picks,
     judge_plan_made,
     judge_stalls,
+    machine_judged,
     stall_testing,
     unanswered_events,
 )
@@ -129,3 +130,25 @@ def test_a_run_of_unanswered_states_is_a_late_event_of_its_own_window():
     assert not canary([(104.69, 45.0)]).explains(*ev[0])
     aud.summary = {"unanswered_states": 0, "unanswered_at": []}
     assert unanswered_events(aud, TS, 0.045, 0.0035) == []
+
+
+def test_a_timing_failure_is_the_machine_s_only_inside_a_stop_and_names_the_canary_else():
+    def fail():
+        raise AssertionError("slipped 3.04 s")
+
+    # a 12 ms stop inside the window: XFAIL, with the canary's account
+    with pytest.raises(XFAIL, match="machine stopped.*slipped 3.04 s"):
+        with machine_judged(canary([(5.0, 12.0)]), 1.0, 9.0):
+            fail()
+    # the same stop outside the window, and wake-ups 0.8 ms late: the failure stands, and says
+    # what the canary saw in the window (1.6 ms of 8 s lost, 0.8 ms its latest)
+    with pytest.raises(AssertionError, match=r"slipped 3.04 s \(no machine stop in the window: "
+                                             r"the canary lost 0.00 s of 8 s, its latest "
+                                             r"wake-up 0.8 ms late\)"):
+        with machine_judged(canary([(0.5, 12.0), (4.0, 0.8), (6.0, 0.8)]), 1.0, 9.0):
+            fail()
+    with pytest.raises(AssertionError, match=r"^slipped 3.04 s$"):  # no canary: as raised
+        with machine_judged(None, 1.0, 9.0):
+            fail()
+    with machine_judged(canary([]), 1.0, 9.0):  # nothing raised: nothing to judge
+        pass

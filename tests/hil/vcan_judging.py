@@ -48,7 +48,12 @@ def machine_judged(canary: CanaryReport | None, t0: float, t1: float):
     except (AssertionError, KeyError) as exc:  # KeyError: a state with no answer at all
         if canary is not None and canary.machine_stalled(t0, t1):
             pytest.xfail(f"the machine stopped during the run ({canary.describe()}): {exc}")
-        raise
+        if canary is None:
+            raise
+        seen = [ms for _, ms in canary.stalls(t0, t1)]
+        raise AssertionError(f"{exc} (no machine stop in the window: the canary lost "
+                             f"{canary.stopped_s(t0, t1):.2f} s of {t1 - t0:.0f} s, its latest "
+                             f"wake-up {max(seen, default=0.0):.1f} ms late)") from exc
 
 
 def judge_late_events(canary: CanaryReport | None, late: list[tuple[float, float, float]],

@@ -172,12 +172,18 @@ class Rig:
                     p.wait(5)
 
 
-def soak_timing_args() -> list[str]:
-    """``truck-hil soak`` options for RIG_TIMING (none on a native vcan)."""
-    if RIG_TIMING is None:
-        return []
-    return ["--actuation-delay", str(RIG_TIMING["actuation_delay"]),
-            "--deadline", str(RIG_TIMING["deadline"])]
+def soak_rig_args() -> list[str]:
+    """``truck-hil soak`` options of the rig: ``--rt`` (the plant, the daemon and its solver at
+    the real-time ladder of ``Rig``, where permitted) and RIG_TIMING's (none on a native vcan).
+
+    A soak at normal priority leaves the plant to the fair scheduler, which on UML's one
+    nearly full CPU makes it late by more than a period and its clock slip while no canary at
+    SCHED_FIFO sees the machine stop (docs/soak.md, the table of fresh-machine failures)."""
+    args = ["--rt"]
+    if RIG_TIMING is not None:
+        args += ["--actuation-delay", str(RIG_TIMING["actuation_delay"]),
+                 "--deadline", str(RIG_TIMING["deadline"])]
+    return args
 
 
 def daemon_config(config: dict | None, filters: bool = True) -> dict:
