@@ -130,6 +130,9 @@ class LoopBase:
         if cfg.testing.lockstep_plant:
             wire.set_max_spread(LOCKSTEP_MAX_SPREAD)
         self._switch_old: float | None = None  # the switch interval before the run (runloop)
+        # native ids of the threads besides the logger that take the GIL during the run (the
+        # metrics HTTP server's): at SCHED_FIFO they run at the loop's priority (runloop)
+        self.helper_tids: list[int] = []
         self._reuse_counter: int | None = None  # E2E counter of an encoded, unsent command
         self.on_command: Callable[[can.Message, dict], None] | None = None  # test hook
         self.on_skip: Callable[[dict], None] | None = None  # test hook: a stale state skipped

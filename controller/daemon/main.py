@@ -205,11 +205,25 @@ def _run(cfg, params, wire, log) -> int:
         bus.shutdown()
 
 
+def start_metrics(cfg, loop):
+    """Serve /metrics of ``loop`` on observability.metrics_host:metrics_port (OSError if the
+    port is taken); the server's thread runs at the loop's priority while the loop does
+    (``helper_tids``: a scrape holding the GIL is never preempted by the solver). Returns the
+    server."""
+    from controller.daemon.metrics import start_http
+
+    server, thread = start_http(loop.stats, cfg.observability.metrics_host,
+                                cfg.observability.metrics_port)
+    if thread.native_id is not None:
+        loop.helper_tids.append(thread.native_id)
+    return server
+
+
 def _run_with_bus(cfg, params, wire, log, bus) -> int:
     import can
 
     from controller.daemon.loop import ControlLoop
-    from controller.daemon.metrics import format_summary, start_http
+    from controller.daemon.metrics import format_summary
     from controller.daemon.worker import WorkerError, make_worker
 
     try:  # the bus must be readable; drop whatever queued up before we were ready
@@ -233,7 +247,7 @@ def _run_with_bus(cfg, params, wire, log, bus) -> int:
     loop = ControlLoop(cfg, bus, wire, worker, params, log)
     if cfg.observability.metrics_port:
         try:
-            start_http(loop.stats, cfg.observability.metrics_host, cfg.observability.metrics_port)
+            start_metrics(cfg, loop)
         except OSError as exc:
             worker.stop()
             _err(f"config error: observability.metrics_port={cfg.observability.metrics_port}: "

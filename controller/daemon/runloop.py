@@ -213,24 +213,28 @@ class RunMixin(FrameMixin):
 
     def _helpers_realtime(self, on: bool) -> None:
         """The GIL's hand-over to the loop thread while it runs at SCHED_FIFO (``on``; off:
-        back as before). The logger thread, started before the loop took its priority, runs
-        at the loop's priority too: at SCHED_OTHER, preempted (by the solver one below the
-        loop, or ordinary load) while it holds the GIL, it would hold up the loop until it ran
-        again. And the switch interval is GIL_SWITCH_INTERVAL, so the loop gets the GIL from
-        a running holder within about that."""
+        back as before). The helper threads, started before the loop took its priority (the
+        logger, and ``helper_tids``: the metrics HTTP server, whose request threads inherit its
+        policy), run at the loop's priority too: at SCHED_OTHER, preempted (by the solver one
+        below the loop, or ordinary load) while one holds the GIL, it would hold up the loop
+        until it ran again. And the switch interval is GIL_SWITCH_INTERVAL, so the loop gets
+        the GIL from a running holder within about that."""
         if not self.rt.sched_fifo:
             return
-        tid = getattr(self.log, "native_id", None)
+        log_tid = getattr(self.log, "native_id", None)
+        tids = [(t, "logger thread") for t in (log_tid,) if t is not None]
+        tids += [(t, f"helper thread {t}") for t in self.helper_tids]
         if on:
             self._switch_old = sys.getswitchinterval()
             sys.setswitchinterval(min(self._switch_old, realtime.GIL_SWITCH_INTERVAL))
-            why = None if tid is None else realtime.set_fifo(self.cfg.realtime.priority, tid=tid)
-            if why is not None:
-                self.rt.warnings += (f"logger thread not at SCHED_FIFO: {why}",)
+            for tid, who in tids:
+                why = realtime.set_fifo(self.cfg.realtime.priority, tid=tid)
+                if why is not None:
+                    self.rt.warnings += (f"{who} not at SCHED_FIFO: {why}",)
         elif self._switch_old is not None:
             sys.setswitchinterval(self._switch_old)
             self._switch_old = None
-            if tid is not None:
+            for tid, _ in tids:
                 realtime.normal_priority(tid)
 
     def summary(self) -> dict:
