@@ -31,6 +31,10 @@ Readings of the garbled equations:
 * Eq. 3.15-3.16  passive emulation U^0 = -b_pass Y_dDelta^0 over the input horizon, solved by
   forward substitution (velocity at step k depends on inputs before k only) and kept strictly
   inside the constraints (clamped where the passive force would leave the damper's region).
+* Lift-off rows (ours, Eq. 3.22-3.25 applied to the tyre outputs y9-12): y_t,k >= -L_t, L_t =
+  settings.liftoff[t] x the tyre's static load, where the prediction from U^0 comes within
+  kappa L_t, the deepest ``liftoff_rows_max`` per tyre, loosened like Eq. 3.25; appended to the
+  rattle rows (rs_index from LIFTOFF_INDEX0) in the slots of ``rs_rows_max`` they leave.
 * Eq. 3.22-3.25  adaptive rattle-space rows: only where the prediction from U^0 comes within
   kappa*d_rs, at most ``rs_rows_max`` (the deepest), and loosened as b_RS <- b_RS + (1/eta)
   min(0, v_RS) (v_RS = smallest slack at U^0) so U^0 is strictly feasible.
@@ -45,6 +49,7 @@ import numpy as np
 
 from controller.design_model import (
     N_OUTPUTS,
+    Y_TIRE,
     DesignModel,
     Maxima,
     StateSpace,
@@ -56,6 +61,8 @@ from controller.mpc.preview import preview_steps, road_columns
 from controller.mpc.settings import MpcSettings
 from plant.damper_region import PassivityRegion
 from plant.state import DEFL, DEFL_RATE
+
+LIFTOFF_INDEX0 = 1 << 30  # QpData.rs_index of lift-off row j: LIFTOFF_INDEX0 + j
 
 
 @dataclass(frozen=True)
@@ -268,6 +275,9 @@ class MpcFormulation:
         MgU = np.zeros((4 * nu, n_u))
         Mwx = np.zeros((4 * nu, nxe))
         MwU = np.zeros((4 * nu, n_u))
+        tyres, nt = self._liftoff_tyres()
+        Mtx = np.zeros((len(tyres) * nt, nxe))  # tyre rows of steps 1..nt, step-major
+        MtU = np.zeros((len(tyres) * nt, n_u))
         for k in range(ny):
             blk = nx + 4 * (1 + min(k, npv - 1))  # R columns of step k's road force
             if 1 <= k <= nu:
@@ -288,6 +298,9 @@ class MpcFormulation:
                 My_x, My_U = C @ Phi, C @ Gam
                 if npv:
                     My_x[:, blk:blk + 4] += roadp[1]
+            if 1 <= k <= nt:
+                rows_k = slice(len(tyres) * (k - 1), len(tyres) * k)
+                Mtx[rows_k], MtU[rows_k] = My_x[Y_TIRE][tyres], My_U[Y_TIRE][tyres]
             H += My_U.T @ (w2[:, None] * My_U)
             F += My_x.T @ (w2[:, None] * My_U)
             Mdx[4 * k:4 * k + 4], MdU[4 * k:4 * k + 4] = Phi[DEFL], Gam[DEFL]
@@ -306,7 +319,23 @@ class MpcFormulation:
         self.Mdx, self.MdU = Mdx, MdU
         self.Md_all = np.hstack([Mdx, MdU])  # one matvec for the passive deflection prediction
         self.Mvx, self.MvU = Mvx, MvU
+        self.Mtx, self.MtU = Mtx, MtU  # normalised tyre force (y / Maxima.tire) rows
+        self._Mt_all = np.hstack([Mtx, MtU])
         return {"Mgx": Mgx, "MgU": MgU, "Mwx": Mwx, "MwU": MwU}
+
+    def _liftoff_tyres(self) -> tuple[list[int], int]:
+        """The tyres with lift-off rows and the steps they cover (settings.liftoff); sets
+        ``liftoff_L`` ((n_tyres * steps,) normalised bound of each row, step-major) and
+        ``liftoff_tyres``."""
+        st, p = self.settings, self.model.params
+        front, rear, _ = p.computed_static_loads()
+        static = np.array([front, front, rear, rear]) / 2 * p.gravity  # N per tyre
+        lim = np.asarray(st.liftoff, dtype=float) * static
+        tyres = [i for i in range(4) if lim[i] > 0]
+        nt = min(st.liftoff_steps, st.ny - 1) if tyres else 0
+        self.liftoff_tyres = tyres
+        self.liftoff_L = np.tile(lim[tyres], nt) / self.maxima.tire
+        return tyres, nt
 
     def _passivity_groups(self, rows: dict[str, np.ndarray]) -> None:
         """What each passivity group constrains, affine in (x0, U): the force f_g and the
@@ -577,7 +606,8 @@ class MpcFormulation:
             b_const[bad] += (slack[bad] - 1e-9) / st.eta
         # Adaptive rattle space (Eq. 3.22-3.25) from the passive-emulation prediction; step 0
         # (rows 0-3) is not affected by U.
-        y_def = self._Md_all_1 @ np.concatenate([x0, U0])
+        xu = np.concatenate([x0, U0])
+        y_def = self._Md_all_1 @ xu
         near = np.flatnonzero(y_def <= self._rs_thr_1)
         if not near.size:
             A_rs, b_rs, near = self._no_rs
@@ -590,9 +620,45 @@ class MpcFormulation:
             v_rs = float(np.min(A_rs @ U0 - b_rs))
             if v_rs <= 1e-9:
                 b_rs = b_rs + (min(0.0, v_rs) - 1e-9) / st.eta
+        if self.liftoff_L.size:
+            A_rs, b_rs, near = self.liftoff_rows(x0, U0, xu, A_rs, b_rs, near)
         return QpData(H=self.H, g=g, A_plus=self.A_plus, b_const=b_const, b_var=b_var,
                       p=p, rows_per_group=self.rows_per_group, box_lo=box_lo, box_hi=box_hi,
                       A_rs=A_rs, b_rs=b_rs, rs_index=near, U0=U0, x0=x0, v0=v0)
+
+    def predicted_tyre_force(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """(n_tyres * steps,) normalised dynamic tyre force of the lift-off rows' tyres over
+        steps 1..liftoff_steps (step-major) at x0 (nxe,), U (n_u,)."""
+        return self.Mtx @ x0 + self.MtU @ U
+
+    def liftoff_rows(self, x0: np.ndarray, U0: np.ndarray, xu: np.ndarray, A_rs: np.ndarray,
+                     b_rs: np.ndarray, near: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rattle rows with the lift-off rows MtU U >= -L - Mtx x0 appended (module
+        docstring): where y_t(U^0) <= -kappa L, the deepest liftoff_rows_max per tyre and at
+        most as many as the rattle rows leave of rs_rows_max (the rattle rows come first: they
+        keep the bump stop off), each loosened like Eq. 3.25 where U^0 does not meet it
+        strictly (rs_index of a lift-off row: LIFTOFF_INDEX0 + its row); ``xu``: [x0; U0]."""
+        st, L = self.settings, self.liftoff_L
+        depth = -(self._Mt_all @ xu) / L
+        cand = np.flatnonzero(depth >= st.kappa)
+        room = st.rs_rows_max - near.size
+        if not cand.size or room <= 0:
+            return A_rs, b_rs, near
+        cand = cand[np.argsort(-depth[cand], kind="stable")]  # deepest first
+        n_ty = len(self.liftoff_tyres)
+        rank = np.zeros(cand.size, dtype=np.int64)
+        for j in range(n_ty):  # rank of each candidate among its tyre's (row % n_ty)
+            mine = cand % n_ty == j
+            rank[mine] = np.arange(int(mine.sum()))
+        cand = np.sort(cand[rank < st.liftoff_rows_max][:room])
+        A_t = self.MtU[cand]
+        b_t = -L[cand] - self.Mtx[cand] @ x0
+        slack = A_t @ U0 - b_t
+        bad = slack <= 1e-9
+        b_t[bad] += (slack[bad] - 1e-9) / st.eta
+        return (np.vstack([A_rs, A_t]), np.concatenate([b_rs, b_t]),
+                np.concatenate([near, LIFTOFF_INDEX0 + cand]))
 
     def predicted_velocity(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """(4 Nu,) damper velocities (m/s) over the input horizon at x0 (nxe,), U (n_u,)."""

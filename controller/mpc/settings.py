@@ -85,6 +85,14 @@ class MpcSettings:
     tail_bpillar_scale: float = 0.5
     road: RoadSettings | None = None
     preview_s: float = 0.0  # s, road-force preview over the horizon (0: none; preview.py)
+    # Lift-off rows (ours; MpcFormulation.liftoff_rows): the predicted dynamic tyre force
+    # y9-12 of steps 1..liftoff_steps stays above -liftoff[i] x tyre i's static load (the tyre
+    # keeps contact in the linear prediction) where the passive emulation's prediction comes
+    # within kappa of that bound, at most liftoff_rows_max rows per tyre (the deepest);
+    # 0: none for that tyre (FL, FR, RL, RR).
+    liftoff: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    liftoff_steps: int = 60
+    liftoff_rows_max: int = 1
 
     def __post_init__(self) -> None:
         if self.passivity_on not in ("demand", "force") or (
@@ -104,6 +112,13 @@ class MpcSettings:
             raise ValueError(f"MpcSettings: u0_region must be one of {', '.join(U0_REGIONS)} "
                              f"with 0 <= u0_margin < 1e4 N; got {self.u0_region!r}, "
                              f"{self.u0_margin!r}")
+        lift = np.asarray(self.liftoff, dtype=float)
+        if (lift.shape != (4,) or not np.all((lift >= 0) & (lift <= 2))
+                or self.liftoff_steps < 1 or self.liftoff_rows_max < 1):
+            raise ValueError(f"MpcSettings: liftoff must be 4 fractions of the static tyre load "
+                             f"in [0, 2], liftoff_steps and liftoff_rows_max >= 1; got "
+                             f"{self.liftoff!r}, {self.liftoff_steps!r}, "
+                             f"{self.liftoff_rows_max!r}")
         fr = np.asarray(self.chord_fractions)
         if fr.size == 0 or np.any(np.diff(fr) <= 0) or fr[0] <= 0 or fr[-1] >= 1:
             raise ValueError(f"MpcSettings.chord_fractions must increase in (0, 1): {fr}")
@@ -134,5 +149,10 @@ PREVIEW_SETTINGS = replace(TUNED_SETTINGS, weights=PREVIEW_WEIGHTS, preview_s=0.
 # at the default tau_c = 5 ms; at tau_c = 2.5 ms x1.4 is the choice: "The actuation delay").
 PREVIEW_SENSOR_WEIGHTS = replace(PREVIEW_WEIGHTS, tire=(4.5, 4.5, 1.8, 1.8))
 PREVIEW_SENSOR_SETTINGS = replace(PREVIEW_SETTINGS, weights=PREVIEW_SENSOR_WEIGHTS)
+# mpc-preview with lift-off rows on the rear tyres at 0.95 of their static load: the rear
+# tyre's landing after a wheel hop sets the truck's largest tyre force on the bumps
+# (docs/control.md, "Lift-off rows"); the random road never reaches the rows.
+PREVIEW_LIFTOFF_SETTINGS = replace(PREVIEW_SENSOR_SETTINGS, liftoff=(0.0, 0.0, 0.95, 0.95))
 PRESETS = {"thesis": THESIS_SETTINGS, "tuned": TUNED_SETTINGS, "preview": PREVIEW_SETTINGS,
-           "preview-sensor": PREVIEW_SENSOR_SETTINGS}
+           "preview-sensor": PREVIEW_SENSOR_SETTINGS,
+           "preview-sensor-liftoff": PREVIEW_LIFTOFF_SETTINGS}
