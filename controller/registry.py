@@ -102,8 +102,17 @@ def _mpc_c(solver: str) -> Factory:
     return factory
 
 
+def _mpc_preview_c(params: TruckParams, design: Any = None) -> Controller:
+    """mpc-preview as generated C (the DAQP path) with its road source in Python."""
+    from controller.codegen.ctypes_controller import make_c_mpc_preview
+
+    return make_c_mpc_preview(params, design)
+
+
+_mpc_preview_c.delay_designed = True  # type: ignore[attr-defined]  # option 'tau_c'
+
 # The generated C MPCs (controller/codegen: gcc at first use, one ctypes call per cycle).
-C_CONTROLLERS = ("mpc-c", "mpc-daqp-c")
+C_CONTROLLERS = ("mpc-c", "mpc-daqp-c", "mpc-preview-c")
 
 CONTROLLERS: dict[str, Factory] = {
     "passive": _passive,
@@ -122,6 +131,7 @@ CONTROLLERS: dict[str, Factory] = {
     "mpc-oracle": _mpc_preview("oracle"),
     "mpc-preview": _mpc_preview("sensor"),
     "mpc-preview-wheelbase": _mpc_preview("wheelbase"),
+    "mpc-preview-c": _mpc_preview_c,
 }
 
 

@@ -232,7 +232,8 @@ def memory_report(out_dir: str | Path, size: str | None = None) -> MemoryReport:
                 rep.stack[m.group(1)] = int(m.group(2))
                 rep.stack_kind[m.group(1)] = m.group(3)
     rep.estimator = (out / "tsc_est.c").exists()
-    entries = {"tsc.c": ("tsc_step", "tsc_solve"), "tsc_est.c": ("tsc_est_update",)}
+    entries = {"tsc.c": ("tsc_step", "tsc_solve", "tsc_solve_road"),
+               "tsc_est.c": ("tsc_est_update",)}
     for src, names in entries.items():
         if (out / src).exists():
             calls = call_graph((out / src).read_text())

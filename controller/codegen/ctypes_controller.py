@@ -22,6 +22,7 @@ from controller.codegen.emitter import DAQP_TEMPLATE_FILES, TEMPLATE_FILES, TEMP
 from controller.codegen.export import export_controller, export_estimator
 from controller.estimation.online import OnlineEstimator, make_estimator
 from controller.mpc.controller import MpcController, make_mpc
+from controller.mpc.road_map import WheelbasePreview
 from plant.state import N_DAMPERS, N_STATES, Measurement
 
 
@@ -45,6 +46,9 @@ def load_library(path: str | Path) -> ctypes.CDLL:
     lib.tsc_init.restype = None
     lib.tsc_solve.argtypes = [ctypes.c_void_p, _D, _D]
     lib.tsc_solve.restype = ctypes.c_int
+    lib.tsc_solve_road.argtypes = [ctypes.c_void_p, _D, _D, _D]
+    lib.tsc_solve_road.restype = ctypes.c_int
+    lib.tsc_n_road.restype = ctypes.c_uint32
     lib.tsc_step.argtypes = [ctypes.c_void_p, _U8, _U8]
     lib.tsc_step.restype = ctypes.c_int
     lib.tsc_quantize_forces.argtypes = [_D, _D]
@@ -61,12 +65,36 @@ def load_library(path: str | Path) -> ctypes.CDLL:
 
 
 class CController:
-    """Controller protocol on the generated C library (one tsc_ctx per instance)."""
+    """Controller protocol on the generated C library (one tsc_ctx per instance).
 
-    def __init__(self, lib_path: str | Path, name: str = "mpc-c") -> None:
+    A library built with road preview (``tsc_n_road() > 0``: an MPC with preview_s > 0) needs
+    ``road``: the Python MpcController it was generated from, whose road source
+    (``road_forces(meas)``: the look-ahead sensor's road map, controller/mpc/road_map.py) gives
+    R each cycle; the C solves with it (``tsc_solve_road``). Its ``preview_sensor`` is this
+    controller's (the sensor an offline run emulates). The road source must not read the
+    Python controller's own commands (the wheelbase preview does: refused)."""
+
+    def __init__(self, lib_path: str | Path, name: str = "mpc-c",
+                 road: MpcController | None = None) -> None:
         self.lib_path = Path(lib_path)
         self.lib = load_library(self.lib_path)
         self.name = name
+        self.n_road = int(self.lib.tsc_n_road())
+        if bool(self.n_road) != (road is not None):
+            raise ValueError(f"CController {name}: the library reads {self.n_road} road preview "
+                             f"values, so it needs the road source's MpcController exactly "
+                             f"when that is > 0 (road given: {road is not None})")
+        if road is not None:
+            if road.formulation.n_road_in != self.n_road or road.preview is None:
+                raise ValueError(f"CController {name}: the road source must be an MPC with a "
+                                 f"preview of {self.n_road} values")
+            if isinstance(road.preview, WheelbasePreview):
+                raise ValueError(f"CController {name}: the wheelbase preview estimates from "
+                                 "the Python controller's own commands; not generated")
+        self._road = road
+        self.preview_sensor = None if road is None else road.preview_sensor
+        if road is not None:  # the design timing the daemon checks (worker controller_timing)
+            self.settings = road.settings
         self._ctx = ctypes.create_string_buffer(int(self.lib.tsc_ctx_size()))
         self._x = np.zeros(N_STATES)
         self._u = np.zeros(N_DAMPERS)
@@ -102,8 +130,10 @@ class CController:
         return out
 
     def reset(self) -> None:
-        """tsc_init: clear the controller before a new run."""
+        """tsc_init: clear the controller (and the road source) before a new run."""
         self.lib.tsc_init(self._ctx)
+        if self._road is not None:
+            self._road.reset()
 
     def command(self, meas: Measurement) -> np.ndarray:
         """tsc_solve on meas.x (22,), SI; its return code is kept in ``last_return``.
@@ -116,8 +146,19 @@ class CController:
             raise ValueError(f"CController.command: x must have shape ({N_STATES},), "
                              f"got {x.shape}")
         u = np.empty(N_DAMPERS)
-        self.last_return = self.lib.tsc_solve(self._ctx, x.ctypes.data_as(_D),
-                                              u.ctypes.data_as(_D))
+        R = None
+        if self._road is not None and np.isfinite(x).all():  # as MpcController.command
+            R = self._road.road_forces(meas)
+        if R is None:
+            self.last_return = self.lib.tsc_solve(self._ctx, x.ctypes.data_as(_D),
+                                                  u.ctypes.data_as(_D))
+            return u
+        R = np.ascontiguousarray(R, dtype=float)
+        if R.shape != (self.n_road,):
+            raise ValueError(f"CController.command: R must have shape ({self.n_road},), "
+                             f"got {R.shape}")
+        self.last_return = self.lib.tsc_solve_road(self._ctx, x.ctypes.data_as(_D),
+                                                   R.ctypes.data_as(_D), u.ctypes.data_as(_D))
         return u
 
     def step(self, frames: list[bytes | bytearray]) -> tuple[bytes, int]:
@@ -196,6 +237,21 @@ def make_c_mpc(params, design=None, solver: str = "ipm") -> CController:
         raise ValueError(f"make_c_mpc: solver must be one of {', '.join(C_NAMES)}, got "
                          f"{solver!r}")
     return CController(cached_build(make_mpc(params, design, solver)), name=C_NAMES[solver])
+
+
+def make_c_mpc_preview(params, design=None) -> CController:
+    """Registry-style factory of ``mpc-preview-c``: the generated C of mpc-preview (the
+    look-ahead sensor's MPC on the DAQP path, controller.registry), its road source in Python.
+
+    Args:
+        params: the truck (plant) parameters.
+        design: as the mpc-preview factory (an options dict, a TruckParams or None).
+    """
+    from controller.registry import make_controller
+
+    py = make_controller("mpc-preview", params, design)
+    assert isinstance(py, MpcController)
+    return CController(cached_build(py), name="mpc-preview-c", road=py)
 
 
 def make_c_mpc_with_estimator(params, design=None, sensors=None, settings=None

@@ -106,6 +106,9 @@ def _check_structure(ctrl: MpcController) -> None:
         raise ValueError(f"codegen: unexpected passivity row layout {f.A_plus.shape}")
     if f.n_internal < 0 or f.nx != N_STATES + f.n_internal:
         raise ValueError(f"codegen: nx = {f.nx} is not 22 + internal states")
+    if f.liftoff_L.size:
+        raise ValueError(f"codegen: lift-off rows (MpcSettings.liftoff = "
+                         f"{f.settings.liftoff}) are not generated; use a preset without them")
     s = _interior_point(ctrl)
     if getattr(s, "mu_decrease", 1.0) != 1.0 or getattr(s, "tol", 0.0) != 0.0:
         raise ValueError("codegen: the C solver has a fixed mu and a fixed iteration count "
@@ -133,6 +136,9 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
     solver = _interior_point(ctrl)
     e = ExportData()
     nz = f.n_internal
+    # preview (controller/mpc/preview.py): every x0 table has the nxe = nx + NR columns of
+    # x0e = [x0, R]; R's block 0 acts over the delay through E_tau (Eq. P.1)
+    e.ints.update(NR=f.n_road_in, NXE=f.nxe)
     e.ints.update(NX=f.nx, NZ=nz, NU=f.n_u, NH=st.nu, NY4=4 * st.ny, NPASS=f.A_plus.shape[0],
                   NGROUPS=f.n_groups, R=f.rows_per_group, NCHORD=len(f.inner.a),
                   RS_MAX=st.rs_rows_max, N_ITER=solver.n_max,
@@ -149,10 +155,12 @@ def export_controller(ctrl: MpcController, codec: Codec | None = None,
         U0_MARGIN_N=st.u0_margin / f.u_max)
     a = e.arrays
     a["A_tau"], a["B_tau"] = f.A_tau, f.B_tau
+    if f.n_preview:
+        a["E_tau"] = f.E_tau
     a["A_rest_z"], a["B_rest_z"] = f._A_rest[N_STATES:], f._B_rest[N_STATES:]
     a["H2"] = 2.0 * f.H  # the solver's 2H (ipm.py: H2 = 2.0 * qp.H)
     a["Ft"] = np.ascontiguousarray(f.F.T)
-    a["Md_all"] = f.Md_all
+    a["Md_allT"] = np.ascontiguousarray(f.Md_all.T)  # column-major: build_rows' axpy form
     a["d_rs"] = f.d_rs
     a["Mvx"], a["MvU"] = f.Mvx, f.MvU
     a["K_x"], a["K_u"] = f._K_x, f._K_u
@@ -173,9 +181,9 @@ def _export_daqp(e: ExportData, s: DaqpSolver) -> None:
     """The DAQP path's budget and switching constants, its group-velocity map and arena."""
     f = s.formulation
     n_pass = f.A_plus.shape[0]
-    if f.Mgx.shape != (f.n_groups, f.nx) or f.MgU.shape != (f.n_groups, f.n_u):
+    if f.Mgx.shape != (f.n_groups, f.nxe) or f.MgU.shape != (f.n_groups, f.n_u):
         raise ValueError(f"codegen: group velocity map {f.Mgx.shape}, {f.MgU.shape}, expected "
-                         f"({f.n_groups}, {f.nx}), ({f.n_groups}, {f.n_u}) (no preview in C)")
+                         f"({f.n_groups}, {f.nxe}), ({f.n_groups}, {f.n_u})")
     need = daqp_arena_doubles(f.n_u, (4 + n_pass, 4 + n_pass + s.rs_slots))
     e.ints.update(DAQP_MAX_ITER=s.max_iter, DAQP_MAX_ITER_CYCLE=s.max_iter_cycle,
                   DAQP_MIN_RESOLVE_ITER=s.min_resolve_iter, DAQP_MAX_RESOLVES=s.max_resolves,

@@ -39,10 +39,10 @@ from plant.params.yaml_file import read_yaml
 
 PASSIVE = "passive"
 MPC_FAMILY = ("mpc", "mpc-osqp", "mpc-c", "mpc-daqp", "mpc-daqp-c", "mpc-oracle",
-              "mpc-preview", "mpc-preview-wheelbase")
+              "mpc-preview", "mpc-preview-wheelbase", "mpc-preview-c")
 # The preset an MPC's weight overrides start from when the spec names none (the factory's own).
 MPC_DEFAULT_PRESET = {"mpc-oracle": "preview", "mpc-preview": "preview-sensor",
-                      "mpc-preview-wheelbase": "preview"}
+                      "mpc-preview-wheelbase": "preview", "mpc-preview-c": "preview-sensor"}
 # Options each registry factory reads from a design_params dict (controller/registry.py and the
 # factories it calls), with their YAML types; a key not listed here would be ignored silently
 # by the factory, so the spec refuses it.
@@ -63,6 +63,7 @@ CONTROLLER_OPTIONS: dict[str, dict[str, tuple[type, ...]]] = {
     **{name: {"preset": (str,), "time_budget_s": _NUM}
        for name in ("mpc-daqp", "mpc-oracle", "mpc-preview-wheelbase")},
     "mpc-preview": {"preset": (str,), "time_budget_s": _NUM, "road_estimate": (str,)},
+    "mpc-preview-c": {"preset": (str,), "road_estimate": (str,)},
 }
 TOP_KEYS = ("name", "controllers", "scenarios", "seeds", "road_classes", "speeds", "durations",
             "params", "design_params", "estimators", "runs", "report")

@@ -110,7 +110,7 @@ def test_generated_files_and_tables_are_the_python_doubles(gen):
     ctrl, out = gen
     f = ctrl.formulation
     lib = ctypes.CDLL(str(out / "libtsc.so"))
-    for name, ref in (("H2", 2.0 * f.H), ("Md_all", f.Md_all), ("A_plus", f.A_plus),
+    for name, ref in (("H2", 2.0 * f.H), ("Md_allT", f.Md_all.T), ("A_plus", f.A_plus),
                       ("Ft", f.F.T), ("K_x", f._K_x), ("A_tau", f.A_tau)):
         arr = np.ctypeslib.as_array((ctypes.c_double * ref.size).in_dll(lib, f"tsc_{name}"))
         assert np.array_equal(arr, np.ravel(ref)), name  # bit-identical, not just close
@@ -142,7 +142,8 @@ def test_no_dynamic_memory_no_recursion(gen):
     assert not re.search(r"\b(malloc|calloc|realloc|free|alloca)\s*\(", src)
     # the call graph used for the stack figure: complete edges, no recursion
     calls = call_graph(src)
-    assert {"tsc_solve", "tsc_pack_command", "tsc_unpack_state"} <= set(calls["tsc_step"])
+    assert {"tsc_solve_road", "tsc_pack_command", "tsc_unpack_state"} <= set(calls["tsc_step"])
+    assert calls["tsc_solve"] == ("tsc_solve_road",)  # tsc_solve_road without a road
     assert {"chol_solve", "switch_step", "flip_group"} <= set(calls["ipm_solve"])
     assert "region_bounds" in calls["tsc_saturate"]
     for fn in calls:
@@ -157,7 +158,9 @@ def test_memory_report_from_stack_usage_and_sections(gen):
     # static helpers called once are inlined at -O2: their frame is in the caller's figure
     assert rep.stack["tsc_solve"] > 0 and rep.stack["tsc_step"] > 0
     assert set(rep.stack_kind.values()) == {"static"}  # no variable-length stack frames
-    assert rep.worst_stack["tsc_step"] >= rep.worst_stack["tsc_solve"] + rep.stack["tsc_step"]
+    assert (rep.worst_stack["tsc_step"]
+            >= rep.worst_stack["tsc_solve_road"] + rep.stack["tsc_step"])
+    assert rep.worst_stack["tsc_solve"] >= rep.worst_stack["tsc_solve_road"]
     assert rep.worst_stack["tsc_step"] < 8192
     ctrl = gen[0]
     f = ctrl.formulation
@@ -447,7 +450,7 @@ def test_float_tables_halve_the_flash_and_stay_close(tmp_path, params, gen):
     equivalence: forces within 1 N of Python (the wire grid is 16 N), same fallbacks."""
     ctrl = gen[0]
     c = CController.from_controller(ctrl, tmp_path, table_type="float")
-    assert "const float tsc_Md_all" in (tmp_path / "tsc_data.c").read_text()
+    assert "const float tsc_Md_allT" in (tmp_path / "tsc_data.c").read_text()
     rep = memory_report(tmp_path)
     assert rep.rodata < 0.55 * memory_report(gen[1]).rodata
     lock = Lockstep(ctrl, c)

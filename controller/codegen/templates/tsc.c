@@ -61,11 +61,19 @@ static void mpc_passive_force(const double v[4], double u_out[4])
 }
 
 /* ------------------------------------------------------------------ QP construction */
-/* Eq. 3.1: x0 = A_tau [x; z] + B_tau u_prev_n. */
+/* Eq. 3.1: x0 = A_tau [x; z] + B_tau u_prev_n (+ E_tau R_0 with preview, Eq. P.1); with
+ * preview x0 is x0e = [x0, R] (TSC_NXE), R = 0 where road is NULL (MpcFormulation.qp). */
 static void predict_x0(const double x[TSC_NX_MEAS], const double z[TSC_NZ_ALLOC],
-                       const double u_prev_n[4], double x0[TSC_NX])
+                       const double u_prev_n[4], const double *road, double x0[TSC_NXE])
 {
     int i, j;
+#if TSC_NR
+    for (j = 0; j < TSC_NR; ++j) {
+        x0[TSC_NX + j] = (road != NULL) ? road[j] : 0.0;
+    }
+#else
+    (void)road;
+#endif
     for (i = 0; i < TSC_NX; ++i) {
         double acc = 0.0;
         for (j = 0; j < TSC_NX_MEAS; ++j) {
@@ -77,6 +85,15 @@ static void predict_x0(const double x[TSC_NX_MEAS], const double z[TSC_NZ_ALLOC]
         for (j = 0; j < 4; ++j) {
             acc += tsc_B_tau[IDX(i, j, 4)] * u_prev_n[j];
         }
+#if TSC_NR
+        if (road != NULL) { /* MpcFormulation.predict_x0: += E_tau R[:4] after A x + B u */
+            double ar = 0.0;
+            for (j = 0; j < 4; ++j) {
+                ar += tsc_E_tau[IDX(i, j, 4)] * road[j];
+            }
+            acc += ar;
+        }
+#endif
         x0[i] = acc;
     }
 }
@@ -148,8 +165,8 @@ static void passive_emulation(tsc_work *w, const double box_lo[4], const double 
     /* closed form U_1 = K_x x0 + K_u u_0 */
     for (i = 0; i < TSC_NU - 4; ++i) {
         double acc = 0.0;
-        for (j = 0; j < TSC_NX; ++j) {
-            acc += tsc_K_x[IDX(i, j, TSC_NX)] * x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            acc += tsc_K_x[IDX(i, j, TSC_NXE)] * x0[j];
         }
         for (j = 0; j < 4; ++j) {
             acc += tsc_K_u[IDX(i, j, 4)] * U[j];
@@ -158,8 +175,8 @@ static void passive_emulation(tsc_work *w, const double box_lo[4], const double 
     }
     for (i = 0; i < TSC_NU - 4; ++i) {
         double v = 0.0, vu = 0.0, vr = 0.0, side, sv, lo, hi, mag, ww;
-        for (j = 0; j < TSC_NX; ++j) {
-            v += tsc_Mvx[IDX(4 + i, j, TSC_NX)] * x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            v += tsc_Mvx[IDX(4 + i, j, TSC_NXE)] * x0[j];
         }
         for (j = 0; j < 4; ++j) {
             vu += tsc_MvU[IDX(4 + i, j, TSC_NU)] * U[j];
@@ -185,8 +202,8 @@ static void passive_emulation(tsc_work *w, const double box_lo[4], const double 
     /* forward substitution with clamping (MpcFormulation._passive_emulation_loop) */
     for (i = 0; i < TSC_NU; ++i) {
         double acc = 0.0;
-        for (j = 0; j < TSC_NX; ++j) {
-            acc += tsc_Mvx[IDX(i, j, TSC_NX)] * x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            acc += tsc_Mvx[IDX(i, j, TSC_NXE)] * x0[j];
         }
         w->base[i] = acc;
     }
@@ -229,15 +246,15 @@ static int build_rows(tsc_work *w, const double box_lo[4], const double box_hi[4
     int i, j, n_near = 0, n_rows;
     for (i = 0; i < TSC_NU; ++i) {
         double acc = 0.0;
-        for (j = 0; j < TSC_NX; ++j) {
-            acc += tsc_Ft[IDX(i, j, TSC_NX)] * x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            acc += tsc_Ft[IDX(i, j, TSC_NXE)] * x0[j];
         }
         w->g2[i] = 2.0 * acc;
     }
     for (i = 0; i < TSC_NPASS; ++i) {
         double acc = 0.0, q = 0.0, pr = w->p[i / TSC_R], slack;
-        for (j = 0; j < TSC_NX; ++j) {
-            acc += tsc_Bvx[IDX(i, j, TSC_NX)] * x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            acc += tsc_Bvx[IDX(i, j, TSC_NXE)] * x0[j];
         }
         w->b_var[i] = acc;
         for (j = 0; j < TSC_NU; ++j) {
@@ -249,17 +266,21 @@ static int build_rows(tsc_work *w, const double box_lo[4], const double box_hi[4
             w->b_const[i] += (slack - 1e-9) / TSC_ETA;
         }
     }
-    /* adaptive rattle space (Eq. 3.22-3.25) */
+    /* adaptive rattle space (Eq. 3.22-3.25): y_def = Md_all [x0; U0], column by column from
+     * the column-major table (tsc_Md_allT, one row per column of Md_all). Each y_def[i] gets
+     * the same additions in the same order as a row-wise dot product, but the rows do not wait
+     * for each other's additions (NY4 independent sums instead of one dependent chain). */
     for (i = 0; i < TSC_NY4; ++i) {
-        double acc = 0.0;
-        for (j = 0; j < TSC_NX; ++j) {
-            acc += tsc_Md_all[IDX(i, j, TSC_NX + TSC_NU)] * x0[j];
+        w->y_def[i] = 0.0;
+    }
+    for (j = 0; j < TSC_NXE + TSC_NU; ++j) {
+        const double c = (j < TSC_NXE) ? x0[j] : U0[j - TSC_NXE];
+        for (i = 0; i < TSC_NY4; ++i) {
+            w->y_def[i] += tsc_Md_allT[j * TSC_NY4 + i] * c;
         }
-        for (j = 0; j < TSC_NU; ++j) {
-            acc += tsc_Md_all[IDX(i, TSC_NX + j, TSC_NX + TSC_NU)] * U0[j];
-        }
-        w->y_def[i] = acc;
-        if (i >= 4 && acc <= -TSC_KAPPA * tsc_d_rs[i]) {
+    }
+    for (i = 4; i < TSC_NY4; ++i) {
+        if (w->y_def[i] <= -TSC_KAPPA * tsc_d_rs[i]) {
             w->near_idx[n_near++] = i;
         }
     }
@@ -302,11 +323,11 @@ static int build_rows(tsc_work *w, const double box_lo[4], const double box_hi[4
             int src = w->near_idx[i], row = n_rows + i;
             double acc = 0.0, au = 0.0;
             for (j = 0; j < TSC_NU; ++j) {
-                w->A[IDX(row, j, TSC_NU)] = tsc_Md_all[IDX(src, TSC_NX + j, TSC_NX + TSC_NU)];
+                w->A[IDX(row, j, TSC_NU)] = tsc_Md_allT[(TSC_NXE + j) * TSC_NY4 + src];
                 au += w->A[IDX(row, j, TSC_NU)] * U0[j];
             }
-            for (j = 0; j < TSC_NX; ++j) {
-                acc += tsc_Md_all[IDX(src, j, TSC_NX + TSC_NU)] * x0[j];
+            for (j = 0; j < TSC_NXE; ++j) {
+                acc += tsc_Md_allT[j * TSC_NY4 + src] * x0[j];
             }
             w->b[row] = -tsc_d_rs[src] - acc;
             v_rs = dmin(v_rs, au - w->b[row]);
@@ -607,6 +628,8 @@ void tsc_init(tsc_ctx *ctx)
 
 uint32_t tsc_ctx_size(void) { return (uint32_t)sizeof(tsc_ctx); }
 
+uint32_t tsc_n_road(void) { return (uint32_t)TSC_NR; }
+
 void tsc_get_stats(const tsc_ctx *ctx, tsc_stats *out) { *out = ctx->stats; }
 
 static void next_internal(tsc_ctx *ctx, const double x0[TSC_NX], const double u_n[4])
@@ -625,6 +648,12 @@ static void next_internal(tsc_ctx *ctx, const double x0[TSC_NX], const double u_
 }
 
 int tsc_solve(tsc_ctx *ctx, const double x[TSC_NX_MEAS], double u_out[4])
+{
+    return tsc_solve_road(ctx, x, NULL, u_out);
+}
+
+int tsc_solve_road(tsc_ctx *ctx, const double x[TSC_NX_MEAS], const double *road,
+                   double u_out[4])
 {
     tsc_work *w = &ctx->w;
     double u_prev_n[4], v[4], u[4], u_n[4];
@@ -646,9 +675,9 @@ int tsc_solve(tsc_ctx *ctx, const double x[TSC_NX_MEAS], double u_out[4])
     if (finite) {
         double box_lo[4], box_hi[4];
         int n_rows, n_rs = 0, status;
-        predict_x0(x, ctx->z, u_prev_n, w->x0);
+        predict_x0(x, ctx->z, u_prev_n, road, w->x0);
         x0_ok = 1;
-        for (i = 0; i < TSC_NX; ++i) {
+        for (i = 0; i < TSC_NXE; ++i) {
             if (!isfinite(w->x0[i])) {
                 x0_ok = 0;
             }
@@ -708,7 +737,7 @@ int tsc_solve(tsc_ctx *ctx, const double x[TSC_NX_MEAS], double u_out[4])
         for (i = 0; i < TSC_NX_MEAS; ++i) {
             xs[i] = isfinite(x[i]) ? x[i] : 0.0;
         }
-        predict_x0(xs, ctx->z, u_prev_n, w->x0);
+        predict_x0(xs, ctx->z, u_prev_n, NULL, w->x0); /* as Python: without R */
     }
     next_internal(ctx, w->x0, u_n);
     for (i = 0; i < 4; ++i) {
@@ -908,7 +937,7 @@ int tsc_step(tsc_ctx *ctx, const uint8_t frames[TSC_N_STATE_FRAMES][8], uint8_t 
         for (i = 0; i < 4; ++i) {
             v[i] = x[11 + i];
         }
-        if (tsc_solve(ctx, x, u) == TSC_SOLVED) {
+        if (tsc_solve_road(ctx, x, NULL, u) == TSC_SOLVED) {
             uint32_t r;
             tsc_quantize_forces(u, uq);
             r = violations(ctx, uq, v);

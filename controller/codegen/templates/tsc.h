@@ -77,7 +77,7 @@ typedef struct {
     double p[TSC_NGROUPS_ALLOC];       /* passivity side per group (+1 / -1) */
     double y_def[TSC_NY4];             /* predicted deflections of the passive emulation */
     int32_t near_idx[TSC_NY4];         /* rattle rows candidates */
-    double x0[TSC_NX];                 /* state at t_i + tau_c (Eq. 3.1) */
+    double x0[TSC_NXE];                /* state at t_i + tau_c (Eq. 3.1), with preview [x0, R] */
     double base[TSC_NU];               /* Mvx x0 */
 } tsc_work;
 
@@ -107,6 +107,13 @@ void tsc_init(tsc_ctx *ctx);
  * Returns TSC_SOLVED or TSC_FALLBACK. */
 int tsc_solve(tsc_ctx *ctx, const double x[TSC_NX_MEAS], double u_out[4]);
 
+/* tsc_solve with the road preview R (TSC_NR values: the road force at each tractor tyre, / u_max,
+ * block 0 over the delay, block 1 + k over step k; controller/mpc/preview.py Eq. P.1) from the
+ * caller's road source; NULL: R = 0 (as tsc_solve, and as tsc_step: no preview frame in C). A
+ * build without preview (TSC_NR 0) ignores road. */
+int tsc_solve_road(tsc_ctx *ctx, const double x[TSC_NX_MEAS], const double *road,
+                   double u_out[4]);
+
 /* The whole 5 ms cycle on the bus: the five TruckState frames (DBC order: Defl, DeflRate,
  * Body, BodyRate, Axle; 8 bytes each) in, the DamperCommand frame (8 bytes) out, with the
  * passivity check of the quantised forces and the passive fallback. Returns the mode. */
@@ -132,6 +139,9 @@ void tsc_get_stats(const tsc_ctx *ctx, tsc_stats *out);
 
 /* sizeof(tsc_ctx) in bytes (for the memory report). */
 uint32_t tsc_ctx_size(void);
+
+/* TSC_NR: the road preview values tsc_solve_road reads (0: a build without preview). */
+uint32_t tsc_n_road(void);
 
 #if TSC_SOLVER_DAQP
 /* Bytes of the DAQP arena its set-up took in tsc_init (of 8 * TSC_DAQP_ARENA_DOUBLES). */

@@ -251,8 +251,8 @@ static void group_pattern(const tsc_work *w, const double *U, double *p_out)
     int g, j;
     for (g = 0; g < TSC_NGROUPS; ++g) {
         double v = 0.0;
-        for (j = 0; j < TSC_NX; ++j) {
-            v += tsc_Mgx[g * TSC_NX + j] * w->x0[j];
+        for (j = 0; j < TSC_NXE; ++j) {
+            v += tsc_Mgx[g * TSC_NXE + j] * w->x0[j];
         }
         for (j = 0; j < TSC_NU; ++j) {
             v += tsc_MgU[g * TSC_NU + j] * U[j];
