@@ -36,8 +36,9 @@ def _passive(params: TruckParams, design: Any = None) -> Controller:
     return PassiveController.from_params(params)
 
 
-def _baseline(name: str) -> Factory:
-    """Factory for a baseline controller (imported lazily: start-up stays cheap)."""
+def _baseline(name: str, delay_designed: bool = False) -> Factory:
+    """Factory for a baseline controller (imported lazily: start-up stays cheap);
+    ``delay_designed``: its law predicts over the actuation delay (option 'tau_c')."""
 
     def factory(params: TruckParams, design: Any = None) -> Controller:
         """The baseline for truck ``params`` with the baseline's ``design`` options."""
@@ -45,6 +46,8 @@ def _baseline(name: str) -> Factory:
 
         return make(name, params, design)
 
+    if delay_designed:
+        factory.delay_designed = True  # type: ignore[attr-defined]  # option 'tau_c'
     return factory
 
 
@@ -120,9 +123,9 @@ CONTROLLERS: dict[str, Factory] = {
     "skyhook": _baseline("skyhook"),
     "groundhook": _baseline("groundhook"),
     "hybrid": _baseline("hybrid"),
-    "clipped-lq": _baseline("clipped-lq"),
-    "sh-add": _baseline("sh-add"),
-    "active-lq": _baseline("active-lq"),
+    "clipped-lq": _baseline("clipped-lq", delay_designed=True),
+    "sh-add": _baseline("sh-add", delay_designed=True),
+    "active-lq": _baseline("active-lq", delay_designed=True),
     "mpc": _mpc("ipm"),
     "mpc-osqp": _mpc("osqp"),
     "mpc-daqp": _mpc("daqp"),

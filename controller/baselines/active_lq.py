@@ -18,6 +18,7 @@ import numpy as np
 
 from controller.base import ACTIVE
 from controller.baselines.clipped_lq import ClippedLqController, lq_options
+from controller.baselines.common import design_truck
 from plant.params import TruckParams
 
 ACTUATOR = ACTIVE  # read by controller.baselines.actuator without building the controller
@@ -47,7 +48,7 @@ def make_active_lq(params: TruckParams, design: object = None) -> ActiveLqContro
 
     Args:
         design: the registry's design_params: a TruckParams to design from, or options
-            {'rho', 'cab_z_acc', 'damper_lag'} (clipped-lq's options and tuned defaults).
+            {'rho', 'cab_z_acc', 'damper_lag', 'tau_c', 'design_params'} (clipped-lq's
+            options and tuned defaults).
     """
-    return ActiveLqController(params, design if isinstance(design, TruckParams) else None,
-                              **lq_options(design))
+    return ActiveLqController(params, design_truck(design), **lq_options(design))

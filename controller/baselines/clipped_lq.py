@@ -35,7 +35,7 @@ from dataclasses import replace
 import numpy as np
 import scipy.linalg
 
-from controller.baselines.common import BaselineBase, options_from
+from controller.baselines.common import BaselineBase, design_truck, options_from
 from controller.design_model import DesignModel
 from controller.mpc.settings import Weights
 from dbc.timing import ACTUATION_DELAY, CYCLE
@@ -167,15 +167,17 @@ def lq_options(design: object = None) -> dict:
     """ClippedLqController keywords from a registry design_params.
 
     Args:
-        design: options {'rho', 'cab_z_acc', 'damper_lag'} (missing: the tuned defaults), or
-            a TruckParams / None (all defaults).
+        design: options {'rho', 'cab_z_acc', 'damper_lag', 'tau_c' (s, the loop's actuation
+            delay the state is predicted over), 'design_params'} (missing: the tuned defaults
+            and dbc.timing.ACTUATION_DELAY), or a TruckParams / None (all defaults).
 
     Returns:
-        Keywords rho, weights and damper_lag.
+        Keywords rho, weights, damper_lag and tau_c.
     """
     opts = options_from(design)
     weights = replace(Weights(), cab_z_acc=float(opts.get("cab_z_acc", CLIPPED_LQ_Q_ZACC)))
-    return {"rho": opts.get("rho"), "weights": weights, "damper_lag": opts.get("damper_lag")}
+    return {"rho": opts.get("rho"), "weights": weights, "damper_lag": opts.get("damper_lag"),
+            "tau_c": float(opts.get("tau_c", TAU_C))}
 
 
 def make_clipped_lq(params: TruckParams, design: object = None) -> ClippedLqController:
@@ -183,7 +185,6 @@ def make_clipped_lq(params: TruckParams, design: object = None) -> ClippedLqCont
 
     Args:
         design: the registry's design_params: a TruckParams to design from, or options
-            {'rho', 'cab_z_acc', 'damper_lag'} (lq_options).
+            {'rho', 'cab_z_acc', 'damper_lag', 'tau_c', 'design_params'} (lq_options).
     """
-    return ClippedLqController(params, design if isinstance(design, TruckParams) else None,
-                               **lq_options(design))
+    return ClippedLqController(params, design_truck(design), **lq_options(design))

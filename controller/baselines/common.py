@@ -50,6 +50,15 @@ def options_from(design: object) -> dict:
     return dict(design) if isinstance(design, dict) else {}
 
 
+def design_truck(design: object) -> TruckParams | None:
+    """The TruckParams a registry design_params names: itself, or a dict's 'design_params'
+    (controller.registry.make_controller wraps one so as to add the option 'tau_c'); else
+    None (the loaded truck)."""
+    if isinstance(design, dict):
+        design = design.get("design_params")
+    return design if isinstance(design, TruckParams) else None
+
+
 def parallel_passive(v_rel: np.ndarray, c_p: np.ndarray) -> np.ndarray:
     """Force (N) of a passive damper c_p (N*s/m) in parallel: -c_p v_rel (m/s)."""
     return -np.asarray(c_p) * np.asarray(v_rel, dtype=float)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.baselines.common import BaselineBase, options_from
+from controller.baselines.common import BaselineBase, design_truck, options_from
 from dbc.timing import ACTUATION_DELAY, CYCLE
 from plant.params import TruckParams
 from plant.state import DEFL_RATE, Measurement
@@ -82,6 +82,12 @@ class ShAddController(BaselineBase):
         self.lag_tau = self.design_params.dampers.time_constant
         self._v_s_prev: np.ndarray | None = None
         self._w_act = np.zeros(4)  # N, lagged demand when the previous command started to act
+
+    @property
+    def ts(self) -> float:
+        """s, the period it is designed for (with ``tau_c``: the daemon's design-timing check,
+        controller.daemon.worker.controller_timing)."""
+        return self.dt_ctrl
 
     def reset(self) -> None:
         """Forget the previous command, corner velocity and lagged demand."""
@@ -140,9 +146,11 @@ def make_sh_add(params: TruckParams, design: object = None) -> ShAddController:
 
     Args:
         design: the registry's design_params: a TruckParams to design from, or options
-            'alpha' (rad/s), 'c_high' (N*s/m), 'acc_source' (missing: the tuned defaults).
+            'alpha' (rad/s), 'c_high' (N*s/m), 'acc_source', 'design_params' (a TruckParams)
+            and 'tau_c' (s, the loop's actuation delay its lag estimate runs on; missing: the
+            tuned defaults and dbc.timing.ACTUATION_DELAY).
     """
     opts = options_from(design)
-    return ShAddController(params, design if isinstance(design, TruckParams) else None,
-                           alpha=opts.get("alpha"), c_high=opts.get("c_high"),
-                           acc_source=opts.get("acc_source"))
+    return ShAddController(params, design_truck(design), alpha=opts.get("alpha"),
+                           c_high=opts.get("c_high"), acc_source=opts.get("acc_source"),
+                           tau_c=float(opts.get("tau_c", ACTUATION_DELAY)))

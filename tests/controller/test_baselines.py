@@ -322,3 +322,36 @@ def test_sh_add_lag_estimate_of_the_applied_force_follows_the_commands(tau_c):
         np.testing.assert_allclose(c._w_act, w_ref, atol=1e-9)
         assert np.all(REGION.contains(x[DEFL_RATE], u, tol=1e-6))
         u_prev = u
+
+
+@pytest.mark.parametrize("name", ["sh-add", "clipped-lq", "active-lq"])
+def test_the_loop_s_actuation_delay_reaches_the_delay_models(name):
+    """make_controller(tau_c=...) designs sh-add's lag estimate and the LQs' prediction for the
+    loop's delay (the daemon passes timing.actuation_delay), also with a TruckParams design
+    (wrapped by the registry as {'design_params': ..., 'tau_c': ...})."""
+    from controller.baselines.clipped_lq import design_system, zoh
+    from plant.params import UNLOADED_PARAMS
+
+    unloaded = load_params(UNLOADED_PARAMS)
+    for design in (None, unloaded):
+        c = make_controller(name, PARAMS, design, tau_c=0.00375)
+        assert c.tau_c == 0.00375 and c.ts == 0.005
+        if design is not None:
+            assert c.design_params is unloaded
+        if name != "sh-add":  # x0 = A^(tau_c) x + B^(tau_c) u_prev (Eq. 3.1)
+            A, B, _, _ = design_system(c.model, c.lag_tau)
+            A_tau, B_tau = zoh(A, B, 0.00375)
+            np.testing.assert_allclose(c.A_tau, A_tau, rtol=1e-12, atol=1e-15)
+            assert not np.allclose(c.A_tau, zoh(A, B, 0.005)[0])
+    # sh-add's lag estimate: one period after a command u began, the applied force is the lag's
+    # (1 - a) u, a = exp(-(Ts - tau_c) / tau), saturated at the velocity: it depends on tau_c
+    x = np.r_[np.full(11, 0.002), np.full(11, 0.2)]
+    f = {}
+    for tau_c in (0.0025, 0.005):
+        c = make_controller("sh-add", PARAMS, {"acc_source": "model-lag"}, tau_c=tau_c)
+        u = c.command(meas(x))
+        f[tau_c] = c.applied_force(x[DEFL_RATE])
+        a = np.exp(-(0.005 - tau_c) / PARAMS.dampers.time_constant)
+        np.testing.assert_allclose(f[tau_c], REGION.saturate(x[DEFL_RATE], (1 - a) * u),
+                                   rtol=1e-12)
+    assert np.all(np.abs(f[0.0025] - f[0.005]) > 100.0)  # N

@@ -98,9 +98,12 @@ def controller_timing(ctrl) -> dict:
 
     Returns:
         {"ts": s, "tau_c": s} from the MPC's ``settings.ts`` / ``settings.tau_c`` (thesis
-        Eq. 3.1), each only where it is a number; {} otherwise.
+        Eq. 3.1), or a baseline's own ``ts`` / ``tau_c`` (sh-add, clipped-lq: their delay
+        models), each only where it is a number; {} otherwise.
     """
     st = getattr(ctrl, "settings", None)
+    if st is None:
+        st = ctrl
     out = {}
     for key in ("ts", "tau_c"):
         v = getattr(st, key, None)
