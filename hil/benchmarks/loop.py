@@ -33,6 +33,7 @@ import can
 import numpy as np
 
 from controller.daemon.metrics import percentiles
+from hil.benchmarks.loop_states import STATE_KINDS, state_frames, synthetic_states
 from hil.sched import try_sched_fifo
 
 _channels = itertools.count()
@@ -70,21 +71,56 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="on: the source also sends a road preview profile (RoadPreview1..4, "
                         "11 points per track) after every 40th state, 5 Hz as the plant node "
                         "does (default off)")
-    p.add_argument("--timing", choices=("default", "fast", "both"), default="default",
+    p.add_argument("--states", choices=STATE_KINDS, default="synthetic",
+                   help="the state stream (hil/benchmarks/loop_states.py): synthetic (30 mm "
+                        "sinusoids, the solver busy every cycle) or road (the loaded truck on "
+                        "the class-B random road, the states a daemon meets there) "
+                        "(default synthetic)")
+    p.add_argument("--timing", type=_timing_arg, default="default",
                    help="the loop's timing: default (dbc.timing.DEFAULT_TIMING), fast "
-                        "(FAST_TIMING: tau_c 2.5 ms, deadline 2 ms, solver budget 1 ms), or "
-                        "both side by side (default: default)")
+                        "(FAST_TIMING: tau_c 2.5 ms, deadline 2 ms, solver budget 1 ms), "
+                        "both side by side, or TAU_C:DEADLINE[:BUDGET] in ms (e.g. 3.75:3:2; "
+                        "budget default: the deadline less 1 ms) (default: default)")
     p.add_argument("--pin", choices=("off", "on", "both"), default="off",
                    help="on: the loop and its solver on the last CPU (realtime.cpu_affinity, "
                         "worker_cpu_affinity), the state source on the first (default off)")
 
 
-PREVIEW_EVERY = 40  # states between road preview profiles (200 ms, the DBC's cycle)
 FAST_TIME_BUDGET = 0.001  # s, the solver budget under FAST_TIMING (its send time is 1.5 ms)
 
 
+def custom_timing(text: str) -> tuple[float, float, float]:
+    """(tau_c, deadline, solver budget) in s of a ``TAU_C:DEADLINE[:BUDGET]`` timing in ms
+    (budget default: the deadline less 1 ms); ValueError naming the value unless 0 < budget
+    < deadline < tau_c <= the cycle (dbc/timing.py)."""
+    from dbc.timing import CYCLE
+
+    try:
+        ms = [float(v) for v in text.split(":")]
+    except ValueError:
+        ms = []
+    if len(ms) == 2:
+        ms.append(ms[1] - 1.0)
+    if len(ms) != 3 or not 0 < ms[2] < ms[1] < ms[0] <= CYCLE * 1e3:
+        raise ValueError(f"bench loop: timing must be 'default', 'fast', 'both' or TAU_C:"
+                         f"DEADLINE[:BUDGET] in ms with 0 < budget < deadline < tau_c <= "
+                         f"{CYCLE * 1e3:g}, got {text!r}")
+    return ms[0] * 1e-3, ms[1] * 1e-3, ms[2] * 1e-3
+
+
+def _timing_arg(text: str) -> str:
+    """argparse type of --timing: the text, once it names a timing."""
+    if text not in ("default", "fast", "both"):
+        try:
+            custom_timing(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def timing_overrides(timing: str) -> dict[str, dict]:
-    """The daemon config sections of ``timing`` ('default' or 'fast', dbc/timing.py)."""
+    """The daemon config sections of ``timing`` ('default', 'fast' (dbc/timing.py) or
+    TAU_C:DEADLINE[:BUDGET] in ms, :func:`custom_timing`)."""
     from dbc.timing import FAST_TIMING
 
     if timing == "default":
@@ -92,33 +128,9 @@ def timing_overrides(timing: str) -> dict[str, dict]:
     if timing == "fast":
         return {"timing": FAST_TIMING.section(),
                 "controller": {"time_budget": FAST_TIME_BUDGET}}
-    raise ValueError(f"bench loop: timing must be 'default' or 'fast', got {timing!r}")
-
-
-def _states(n: int, codec, preview: bool = False) -> list[list[can.Message]]:
-    """The n states' frames; ``preview``: a profile's four frames after every PREVIEW_EVERY-th
-    state (its heights change from profile to profile, age 55 ms)."""
-    from dbc.codec import TruckStateFrame
-    from dbc.preview import PreviewCodec
-    from plant.preview import RoadPreview
-    from plant.state import DEFL, DEFL_RATE
-
-    pc = PreviewCodec(codec) if preview else None
-
-    w = 2 * np.pi * np.array([1.3, 1.7, 2.9, 3.1])
-    ph = np.array([0.0, 1.0, 2.0, 3.0])
-    out = []
-    for k in range(n):
-        t = k * 0.005
-        x = np.zeros(22)
-        x[DEFL] = 0.03 * np.sin(w * t + ph)
-        x[DEFL_RATE] = 0.03 * w * np.cos(w * t + ph)
-        out.append(codec.encode_state(TruckStateFrame(seq=k, x=x, speed=20.0)))
-        if pc is not None and k % PREVIEW_EVERY == 0:
-            i = k // PREVIEW_EVERY
-            h = 0.02 * np.sin(0.7 * np.arange(11)[None, :] + np.array([[0.0], [0.4]]) + i)
-            out[-1] += pc.encode(RoadPreview(t=0.0, ds=1.0, heights=np.round(h, 3)), i, 0.055)
-    return out
+    tau_c, deadline, budget = custom_timing(timing)
+    return {"timing": {"actuation_delay": tau_c, "deadline": deadline},
+            "controller": {"time_budget": budget}}
 
 
 _FRAME = struct.Struct("<dIB?8s")  # send time (time.time), id, dlc, extended, data
@@ -184,7 +196,8 @@ def pin_cpus() -> tuple[int, int] | None:
 
 def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, times,
                     ready, go, cpu: int | None = None,
-                    preview: bool = False) -> None:  # pragma: no cover - child
+                    preview: bool = False,
+                    states: str = "synthetic") -> None:  # pragma: no cover - child
     """The state source in its own process: n states at 5 ms (absolute schedule from when
     ``go`` is set); times[3k..3k+2] = scheduled, first frame sent, last frame sent
     (CLOCK_MONOTONIC, the same in every process). ``cpu``: pin it there."""
@@ -194,7 +207,7 @@ def _source_process(sock: socket.socket, n: int, fifo_priority: int | None, time
         os.sched_setaffinity(0, {cpu})
     if fifo_priority:
         try_sched_fifo(fifo_priority)
-    frames = _states(n, Codec(), preview)
+    frames = state_frames(states, n, Codec(), preview)
     bus = SocketPairBus(sock)
     ready.set()
     go.wait(60)
@@ -224,14 +237,14 @@ class _Source:
 
     def __init__(self, source: str, n: int, fifo: bool, priority: int,
                  cpus: tuple[int, int] | None, interface: str, channel: str,
-                 backend: str, preview: bool = False) -> None:
+                 backend: str, preview: bool = False, states: str = "synthetic") -> None:
         from dbc.bus import open_bus
         from dbc.codec import Codec
 
         self.n, self.fifo, self.priority, self.cpus = n, fifo, priority, cpus
         self.proc = None
         self.frames: list[list[can.Message]] = []
-        self.last_id = _states(1, Codec())[0][-1].arbitration_id
+        self.last_id = synthetic_states(1, Codec())[0][-1].arbitration_id
         if source == "process":
             ctx = mp.get_context("spawn")
             a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -240,12 +253,12 @@ class _Source:
             ready, self._go = ctx.Event(), ctx.Event()
             self.proc = ctx.Process(target=_source_process, daemon=True, args=(
                 b, n, min(priority + 1, 99) if fifo else None, self._times, ready, self._go,
-                None if cpus is None else cpus[0], preview))
+                None if cpus is None else cpus[0], preview, states))
             self.proc.start()
             b.close()
             ready.wait(60)
         else:
-            self.frames = _states(n, Codec(), preview)
+            self.frames = state_frames(states, n, Codec(), preview)
             self.bus = open_bus(interface, channel, backend=backend)
             self._src = open_bus(interface, channel, backend=backend)
         self.sched = np.full(n, np.nan)
@@ -311,12 +324,14 @@ def _pct(x) -> dict:
 def run_case(controller: str, fifo: bool, seconds: float, priority: int, interface: str,
              channel: str | None, speculative: bool = True, executor: str = "process",
              source: str = "thread", busy_poll: float = 0.0, backend: str = "raw",
-             pin: bool = False, preview: bool = False, timing: str = "default") -> dict:
+             pin: bool = False, preview: bool = False, timing: str = "default",
+             states: str = "synthetic") -> dict:
     """One case. ``source`` thread: the state source is a thread of this process on
     ``interface`` (virtual: shares the daemon's GIL); process: its own process, connected
     to the daemon by a socket pair (SocketPairBus). ``backend``: socketcan back end of both
     buses (raw: dbc.rawcan.RawCanBus, python-can: SocketcanBus). ``pin``: source and daemon
-    on CPUs of their own (``pin_cpus``; ignored with one CPU). ``timing``: timing_overrides."""
+    on CPUs of their own (``pin_cpus``; ignored with one CPU). ``timing``: timing_overrides.
+    ``states``: the state stream (loop_states.state_frames)."""
     from controller.daemon.config import load_config
     from controller.daemon.logs import JsonLog
     from controller.daemon.loop import ControlLoop
@@ -340,7 +355,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     })
     n = int(round(seconds / 0.005))
     log = JsonLog("error")
-    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend, preview)
+    src = _Source(source, n, fifo, priority, cpus, interface, ch, backend, preview, states)
     worker = make_worker(cfg, worker_spec(cfg))
     worker.start(wait=cfg.timing.worker_start_timeout)
     loop = ControlLoop(cfg, src.bus, DbcWire(), worker, load_params(), log)
@@ -376,6 +391,7 @@ def run_case(controller: str, fifo: bool, seconds: float, priority: int, interfa
     return {
         "controller": controller, "sched_fifo_requested": fifo, "speculative": speculative,
         "timing": timing, "actuation_delay_ms": cfg.timing.actuation_delay * 1e3,
+        "states": states,
         "executor": summary.get("executor", executor), "source": source, "preview": preview,
         "preview_counts": summary.get("preview", {}),
         **_transport(source, interface, backend, cpus), "busy_poll_ms": busy_poll * 1e3,
@@ -471,6 +487,7 @@ def run(args: argparse.Namespace) -> dict:
         getattr(args, "preview", "off")]
     t_arg = getattr(args, "timing", "default")
     timings = ("default", "fast") if t_arg == "both" else (t_arg,)
+    states = getattr(args, "states", "synthetic")
     cases = []
     for fifo in fifos:
         if floor:  # the machine's floor first, for every source / pinning / back end of the block
@@ -493,7 +510,8 @@ def run(args: argparse.Namespace) -> dict:
                                     timings):
                                 cases.append(run_case(name, fifo, args.seconds, args.priority,
                                                       args.interface, args.channel, spec, ex,
-                                                      srck, bp, be, pn, pv, tm))
+                                                      srck, bp, be, pn, pv, tm,
+                                                      states))
     report = {"seconds": args.seconds, "interface": args.interface, "cases": cases,
               "machine": f"{os.cpu_count()} CPUs, {os.uname().sysname} {os.uname().release}",
               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -543,7 +561,9 @@ def format_report(r: dict) -> str:
                      + (f", road preview 5 Hz ({c['preview_counts'].get('profiles', 0)} "
                         "profiles)" if c.get("preview") else "")
                      + (f", timing {c['timing']} (tau_c {c['actuation_delay_ms']:g} ms)"
-                        if c.get("timing", "default") != "default" else ""))
+                        if c.get("timing", "default") != "default" else "")
+                     + (f", {c['states']} states" if c.get("states", "synthetic") != "synthetic"
+                        else ""))
         for what in ("latency", "latency_from_source", "latency_solved", "receive",
                      "source_burst", "pickup",
                      "pickup_read", "decode", "cycle", "cycle_pre", "roundtrip", "cycle_post",

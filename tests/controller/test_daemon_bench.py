@@ -119,3 +119,25 @@ def test_bench_loop_timing_both_runs_the_default_and_the_fast_timing():
     assert bench.timing_overrides("fast")["controller"]["time_budget"] == bench.FAST_TIME_BUDGET
     with pytest.raises(ValueError, match="timing must be"):
         bench.timing_overrides("slow")
+
+
+def test_bench_loop_custom_timing_reaches_the_daemon_and_bad_ones_are_refused():
+    """--timing TAU_C:DEADLINE[:BUDGET] (ms): the daemon's actuation delay, deadline and solver
+    budget; a timing the cycle cannot hold is refused naming the value."""
+    args = argparse.Namespace(seconds=0.3, controllers="passive", fifo="off", priority=50,
+                              floor="off", interface="virtual", channel=None,
+                              speculative="on", timing="3.75:3")
+    (case,) = bench.run(args)["cases"]
+    assert case["actuation_delay_ms"] == pytest.approx(3.75)
+    assert case["deadline_ms"] == pytest.approx(3.0) and case["timing"] == "3.75:3"
+    assert bench.timing_overrides("3.75:3")["controller"]["time_budget"] == pytest.approx(2e-3)
+    assert bench.custom_timing("4:3.5:1.2") == pytest.approx((4e-3, 3.5e-3, 1.2e-3))
+    for bad in ("3:3.75", "6:4", "3.75", "a:b", "2:1.5:1.5", "3:0.5"):
+        with pytest.raises(ValueError, match=f"timing must be.*got '{bad}'"):
+            bench.custom_timing(bad)
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert parser.parse_args(["--timing", "3.75:3:2"]).timing == "3.75:3:2"
+    assert parser.parse_args(["--timing", "fast"]).timing == "fast"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--timing", "6:4"])
