@@ -162,26 +162,24 @@ class RoadMap:
         shifts = np.array([0.0, 0.5 * slope_ds, -0.5 * slope_ds])[:, None, None]
         pts = (s[None] + shifts).reshape(3 * n, 4)  # here, ahead, behind: one map lookup
         h = self.heights(pts, np.broadcast_to(TRACK_OF_TYRE, pts.shape))
-        r, r_ahead, r_back = (_hold_fill(h[i * n:(i + 1) * n]) for i in range(3))
+        # the three lookups side by side as columns, so one hold-fill does them all
+        filled = _hold_fill(h.reshape(3, n, 4).transpose(1, 0, 2).reshape(n, 12))
+        r, r_ahead, r_back = filled.reshape(n, 3, 4).transpose(1, 0, 2)
         rate = v * (r_ahead - r_back) / slope_ds
         return ((k_t * r + c_t * rate) / f.u_max).ravel()
 
 
 def _hold_fill(r: np.ndarray) -> np.ndarray:
     """NaNs of each column replaced by the nearest earlier known value, leading ones by the
-    first known, all-NaN columns by 0."""
-    out = r.copy()
-    for j in range(out.shape[1]):
-        col = out[:, j]
-        known = np.flatnonzero(~np.isnan(col))
-        if known.size == col.size:
-            continue
-        if not known.size:
-            col[:] = 0.0
-            continue
-        last = np.maximum.accumulate(np.where(~np.isnan(col), np.arange(col.size), -1))
-        last[last < 0] = known[0]
-        out[:, j] = col[last]
+    first known, all-NaN columns by 0 (all columns at once: a per-cycle path)."""
+    known = ~np.isnan(r)
+    if known.all():
+        return r.copy()
+    rows = np.arange(r.shape[0])[:, None]
+    last = np.maximum.accumulate(np.where(known, rows, -1), axis=0)
+    last = np.where(last < 0, np.argmax(known, axis=0)[None, :], last)  # leading: the first
+    out = np.take_along_axis(r, last, axis=0)
+    out[:, ~known.any(axis=0)] = 0.0
     return out
 
 

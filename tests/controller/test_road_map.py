@@ -73,6 +73,30 @@ def test_hold_fill():
                                                   [2.0, 3.0, 0.0]])
 
 
+def _hold_fill_loop(r: np.ndarray) -> np.ndarray:
+    """The rule of _hold_fill element by element (an independent reference)."""
+    out = r.copy()
+    for j in range(r.shape[1]):
+        known = [i for i in range(r.shape[0]) if not np.isnan(r[i, j])]
+        for i in range(r.shape[0]):
+            if not known:
+                out[i, j] = 0.0
+            elif np.isnan(r[i, j]):
+                earlier = [k for k in known if k < i]
+                out[i, j] = r[earlier[-1] if earlier else known[0], j]
+    return out
+
+
+def test_hold_fill_matches_the_element_by_element_rule_on_random_gaps():
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        r = rng.normal(size=(int(rng.integers(1, 30)), 12))
+        r[rng.random(r.shape) < rng.uniform(0, 1)] = np.nan
+        got = _hold_fill(r)
+        np.testing.assert_array_equal(got, _hold_fill_loop(r))
+        assert not np.shares_memory(got, r)
+
+
 def test_oracle_preview_forces_are_the_true_road_forces():
     """After the rear axle has reached mapped road, R equals k_t r + c_t r' of the
     excitation's own per-wheel road (an independent interpolation of its time histories)."""
