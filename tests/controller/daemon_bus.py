@@ -255,9 +255,9 @@ def feed_stepped(loop: ControlLoop, wire: DbcWire, listener: can.BusABC, n: int,
     """States 0..n-1 (hil.benchmarks.loop's) fed to ``loop`` one at a time, the simulated clock
     ``clock[0]`` one ``period`` on before each; the frames carry no bus timestamp, so only that
     clock dates them. Returns the DamperCommands ``listener`` then finds on the bus, decoded."""
-    from hil.benchmarks.loop import _states
+    from hil.benchmarks.loop_states import synthetic_states
 
-    for frames in _states(n, Codec()):
+    for frames in synthetic_states(n, Codec()):
         clock[0] += period
         for m in frames:
             m.timestamp = 0.0

@@ -115,13 +115,13 @@ def test_a_superseded_state_is_answered_only_over_an_unbroken_chain():
     import time
 
     from dbc.codec import Codec
-    from hil.benchmarks.loop import _states
+    from hil.benchmarks.loop_states import synthetic_states
 
     ch = "superseded-chain"
     loop, bus, worker = _inline_passive_loop(ch)
     recs: list[dict] = []
     loop.on_command = lambda msg, r: recs.append(r)
-    states = _states(40, Codec())
+    states = synthetic_states(40, Codec())
 
     def feed(ks):
         batch = []
@@ -157,11 +157,11 @@ def test_a_sequence_gap_is_counted_alike_whether_its_state_is_solved_or_supersed
     (the fuzz of tests/controller/test_daemon_fuzz_vcan.py found the count depending on the
     read batches, i.e. on timing)."""
     from dbc.codec import Codec
-    from hil.benchmarks.loop import _states
+    from hil.benchmarks.loop_states import synthetic_states
 
     ch = "gap-counted-alike"
     loop, bus, worker = _inline_passive_loop(ch)
-    states = _states(20, Codec())
+    states = synthetic_states(20, Codec())
 
     def feed(ks):
         batch = [m for k in ks for m in states[k]]
