@@ -75,13 +75,3 @@ class NodeConfig:
         if self.max_age_cycles >= SEQ_MODULUS:
             raise NodeConfigError(f"max_age_cycles must be < {SEQ_MODULUS} (the state sequence "
                                   f"number wraps at {SEQ_MODULUS}), got {self.max_age_cycles}")
-
-
-
-def steps(value: float, dt: float, what: str) -> int:
-    """``value`` s as a whole number of plant samples ``dt`` (NodeConfigError if it is not)."""
-    n = int(round(value / dt))
-    if abs(n * dt - value) > 1e-9 * max(1.0, value):
-        raise NodeConfigError(f"{what} = {value:g} s is not a whole multiple of the plant's "
-                              f"sample time {dt:g} s")
-    return n

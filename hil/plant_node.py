@@ -68,9 +68,10 @@ from controller.ring import Ring
 from dbc import database as dbm
 from dbc.codec import Codec, DamperMode
 from hil.faults import Fault
+from hil.offline import control_grid
 from hil.plant_apply import HOW, EcuInputs, apply_rule
 from hil.plant_clock import TIMING_RING, NodeClock
-from hil.plant_config import CLOCKS, OUTPUTS, NodeConfig, NodeConfigError, steps
+from hil.plant_config import CLOCKS, OUTPUTS, NodeConfig, NodeConfigError
 from hil.plant_frames import (
     PreviewFrames,
     SensorFrames,
@@ -144,20 +145,17 @@ class PlantNode:
             check_state_outputs(sensors, sensor_faults)
 
     def _setup_timing(self) -> None:
-        """Control period, actuation delay and status cadence in plant samples / cycles."""
+        """Control period, actuation delay and status cadence in plant samples / cycles, and
+        the samples per RK4 step (hil.offline.control_grid, the offline loop's rule: two, or
+        one where the period or tau_c is not a whole number of two-sample steps)."""
         cfg, dt = self.cfg, self.exc.dt
-        self.n_ctrl = steps(cfg.period, dt, "period")
-        self.n_delay = steps(cfg.tau_c, dt, "tau_c")
-        if self.n_ctrl < 1:
-            raise NodeConfigError(f"period {cfg.period:g} s is shorter than the plant's sample "
-                                  f"time {dt:g} s")
+        try:
+            self.sub, self.n_ctrl, self.n_delay = control_grid(dt, cfg.period, cfg.tau_c)
+        except ValueError as exc:
+            raise NodeConfigError(f"plant node timing: {exc}") from None
         # A_n = t_n + tau_c = t_{n + delay_cycles} + delay_rem samples: on a state instant
-        # (delay_rem 0) or between two, where it must be an integration point of the plant
+        # (delay_rem 0) or between two, on an integration point of the plant (sub above)
         self.delay_cycles, self.delay_rem = divmod(self.n_delay, self.n_ctrl)
-        if self.delay_rem % 2:
-            raise NodeConfigError(f"tau_c = {cfg.tau_c:g} s must be a whole number of the "
-                                  f"plant's RK4 steps ({2 * dt:g} s): actuation instants are "
-                                  f"integration points")
         self._waited_between = 0.0  # wall s waited at actuation instants since the last state
         st_period = (cfg.status_period if cfg.status_period is not None else
                      self.codec.layouts[dbm.DAMPER_STATUS_MESSAGE].cycle_time)
@@ -471,7 +469,7 @@ class PlantNode:
 
         def hook(k: int, s: np.ndarray) -> bool:
             nonlocal stopped
-            if self.sensors_mode:
+            if self.sensors_mode and k % 2 == 0:  # the sensors' stream steps 2 samples
                 self.on_sample(k, s)
             m = self.actuation_between(k)
             if m is not None and m >= 0:
@@ -485,7 +483,7 @@ class PlantNode:
             self.on_instant(k // n_ctrl, k, float(t_grid[k]), s, send=not stopped)
             return False
 
-        raw = self.plant.simulate(exc, hook=hook)
+        raw = self.plant.simulate(exc, hook=hook, sub=self.sub)
         if raw.states.shape[0] < t_grid.shape[0]:  # ended on stop
             exc = exc.head(raw.states.shape[0])
         # Commands still in flight for the last state(s).

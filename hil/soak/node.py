@@ -116,7 +116,7 @@ class SoakPlant(PlantNode):
             if loop.sensors:  # the sensor signals of this segment's road (cached: cache_rows)
                 self._exc_rows = self.plant.excitation_rows(exc)
             loop.begin(exc, n0)
-            raw = self.plant.simulate(exc, hook=loop.hook, state0=state)
+            raw = self.plant.simulate(exc, hook=loop.hook, state0=state, sub=self.sub)
             state = raw.states[-1].copy()
             n0 += (exc.t.size - 1) // self.n_ctrl
             del raw
@@ -200,7 +200,7 @@ class _SoakLoop:
         if self.stopped or k == self.k_join:
             return
         node = self.node
-        if self.sensors:
+        if self.sensors and k % 2 == 0:  # the sensors' stream steps 2 samples
             node.on_sample(k, s)
         m = node.actuation_between(k)
         if m is not None and self.n0 + m >= 0:

@@ -133,7 +133,9 @@ def run_node(duration: float = 0.6, clock: str = "lockstep", interface: str = "v
     return exc, res
 
 
-@pytest.mark.parametrize("tau_c", [ACTUATION_DELAY, CYCLE, CYCLE + ACTUATION_DELAY])
+# 2.5 ms (FAST_TIMING) and 7.5 ms between state instants, on the two-sample RK4 grid; 3.75 ms
+# between them on a one-sample grid (hil.offline.control_grid); 5 ms (the default) on them
+@pytest.mark.parametrize("tau_c", [0.0025, 0.00375, CYCLE, CYCLE + 0.0025])
 def test_lockstep_applies_commands_at_the_offline_instants(tau_c):
     """Between two state instants (the default), on one and past one: command n acts from
     sample round((t_n + tau_c) / dt), held until the next, in the node and offline alike."""
@@ -385,9 +387,10 @@ def test_bad_configuration_names_the_field():
     exc = build_scenario("random-road", PARAMS, PLANT_DT, duration=0.1, t_start=0.1)
     bus = can.Bus(interface="virtual", channel="plant-node-bad")
     try:
-        with pytest.raises(NodeConfigError, match="tau_c = 0.00125 s must be a whole number "
-                                                  "of the plant's RK4 steps"):
-            PlantNode(PARAMS, exc, bus, NodeConfig(tau_c=0.00125))  # one sample, not a step
+        with pytest.raises(NodeConfigError, match="plant node timing: tau_c = 0.001 s is not "
+                                                  "a whole multiple of the plant step"):
+            PlantNode(PARAMS, exc, bus, NodeConfig(tau_c=0.001))  # not on the sample grid
+        assert PlantNode(PARAMS, exc, bus, NodeConfig(tau_c=0.00125)).sub == 1  # one sample
     finally:
         bus.shutdown()
 
