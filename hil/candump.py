@@ -40,10 +40,6 @@ from dbc.rawcan import (
 )
 
 
-class _Stop(Exception):
-    pass
-
-
 def format_line(can_id: int, dlc: int, data: bytes, sec: int, usec: int, iface: str) -> bytes:
     """One candump -L line for a raw ``struct can_frame`` (id with its flag bits)."""
     if can_id & CAN_ERR_FLAG:
@@ -100,43 +96,44 @@ def _one(sock: socket.socket, out: BinaryIO, iface: str, rec: Recording,
     rec.frames += 1
 
 
+def _drain(sock: socket.socket, out: BinaryIO, iface: str, rec: Recording) -> None:
+    """Write every frame queued on ``sock`` (without waiting)."""
+    while True:
+        try:
+            _one(sock, out, iface, rec, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return
+
+
 def record(channel: str, path: str, ready_fd: int | None = None, batch: float = 0.02
            ) -> Recording:
     """Record until SIGTERM/SIGINT; returns the counts (frames written, dropped by the kernel
     for a full receive queue). ``batch``: s between reads (each takes everything queued)."""
     sock = open_socket(channel)
     rec = Recording()
+    stopped: list[int] = []
 
     def stop(*_: object) -> None:
-        raise _Stop
+        # only a flag: an exception raised here could land between a frame's line and its
+        # count (a line the summary does not count) or before its line (a frame lost)
+        stopped.append(1)
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     with open(path, "wb", buffering=1 << 20) as out:
         if ready_fd is not None:
             os.write(ready_fd, b"1")
-        try:
-            while True:
-                # Batches: sleep, then take everything queued. Each frame keeps its kernel
-                # receive timestamp, so reading late changes nothing in the log, and the
-                # recorder is woken ~1/batch s instead of once per frame (a context switch
-                # per wake-up is dear inside UML). The 8 MB receive buffer holds ~2 s of
-                # traffic at the rig's 1400 frames/s.
-                time.sleep(batch)
-                while True:
-                    try:
-                        _one(sock, out, channel, rec, socket.MSG_DONTWAIT)
-                    except (BlockingIOError, InterruptedError):
-                        break
-        except _Stop:
-            pass
+        while not stopped:
+            # Batches: sleep, then take everything queued. Each frame keeps its kernel
+            # receive timestamp, so reading late changes nothing in the log, and the
+            # recorder is woken ~1/batch s instead of once per frame (a context switch
+            # per wake-up is dear inside UML). The 8 MB receive buffer holds ~2 s of
+            # traffic at the rig's 1400 frames/s.
+            time.sleep(batch)
+            _drain(sock, out, channel, rec)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        while True:  # what is already queued
-            try:
-                _one(sock, out, channel, rec, socket.MSG_DONTWAIT)
-            except (BlockingIOError, InterruptedError):
-                break
+        _drain(sock, out, channel, rec)  # what is already queued
     sock.close()
     return rec
 

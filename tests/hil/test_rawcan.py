@@ -268,3 +268,38 @@ def test_fd_frames_when_the_link_carries_them(vcan0):
     finally:
         rx.shutdown()
         tx.shutdown()
+
+
+def test_a_stop_signal_never_cuts_a_frame_of_the_recording(tmp_path, monkeypatch):
+    """SIGTERM arriving while the recorder takes a frame (here: inside that frame's recvmsg)
+    ends the recording after the queue is drained: every queued frame is a line, each line is
+    counted (the summary's frames equal the log's lines)."""
+    from dbc.rawcan import FRAME
+
+    class FakeSocket:
+        def __init__(self, n: int, kill_at: int) -> None:
+            self.left, self.kill_at, self.taken = n, kill_at, 0
+
+        def recvmsg(self, *_):
+            if not self.left:
+                raise BlockingIOError
+            self.left -= 1
+            self.taken += 1
+            if self.taken == self.kill_at:  # the handler runs before recvmsg returns
+                signal.raise_signal(signal.SIGTERM)
+            return FRAME.pack(0x123, 2, b"\x01\x02" + bytes(6)), [], 0, None
+
+        def close(self) -> None:
+            pass
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        for kill_at in (1, 3, 5):
+            fake = FakeSocket(5, kill_at)
+            monkeypatch.setattr(candump, "open_socket", lambda channel, s=fake: s)
+            log = tmp_path / f"k{kill_at}.log"
+            rec = candump.record("vcan0", str(log), batch=0.0)
+            assert rec.frames == log.read_bytes().count(b"\n") == 5, kill_at
+    finally:
+        signal.signal(signal.SIGTERM, before[0])
+        signal.signal(signal.SIGINT, before[1])
