@@ -70,7 +70,8 @@ def test_an_unknown_stream_is_refused_and_the_bench_reports_the_stream():
     args = argparse.Namespace(seconds=0.3, controllers="passive", fifo="off", priority=50,
                               floor="off", interface="virtual", channel=None,
                               speculative="on", states="road", preview="on")
-    (case,) = bench.run(args)["cases"]
+    report = bench.run(args)
+    (case,) = report["cases"]
     assert case["states"] == "road" and case["preview"]
     assert 0 < case["cycles"] <= case["states_sent"]
-    assert ", road states" in bench.format_report(bench.run(args))
+    assert ", road states" in bench.format_report(report)
